@@ -1,0 +1,24 @@
+# Two entry points for a fresh machine (see README.md):
+#   make demo   runs the main job on bundled example data
+#   make test   runs the full test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+$(BIN)/activate: pyproject.toml
+	test -d $(VENV) || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $(BIN)/activate
+
+.PHONY: venv demo test bench
+venv: $(BIN)/activate
+
+demo: venv
+	$(BIN)/python -m clothjax.demo --out results/demo
+
+test: venv
+	$(BIN)/python -m pytest -n 2 -q tests
+
+bench: venv
+	$(BIN)/python -m benchmarks.hanging66

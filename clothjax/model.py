@@ -1,0 +1,202 @@
+"""Model (constant), State (evolving) and Control (inputs) of a cloth rollout.
+
+* :class:`ClothModel`: topology and rest shape (:class:`~clothjax.mesh.Mesh`), the
+  sparsity structure of the implicit system, position constraints (pins, plane and
+  line constraints), colliders, gravity and the area scaling.
+* :class:`State`: positions, velocities, time, and the history BDF2 needs.
+* :class:`Control`: scripted handles — vertices that follow given trajectories.
+
+All three are immutable ``equinox.Module`` pytrees; arrays are leaves.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from .colliders import Collider
+from .mesh import Mesh
+from .sparse import BlockStructure, build_structure
+from .stretch_shear import AREA_SCALINGS
+
+
+class ClothModel(eqx.Module):
+    """Everything that stays fixed during a rollout.
+
+    mesh: the cloth mesh.
+    structure: block-sparse pattern of the implicit system.
+    filter_S: ``(n_vert, 3, 3)`` position-constraint filter (I free, I−nnᵀ plane,
+        ddᵀ line, 0 pinned). Constrained directions are held at zero velocity.
+    colliders: tuple of :class:`~clothjax.colliders.Collider`.
+    gravity: ``(3,)`` m/s².
+    contact_thickness: collision skin, m.
+    area_scaling: ``"sqrt"`` (thesis) or ``"baraff_witkin"`` (static).
+    """
+
+    mesh: Mesh
+    structure: BlockStructure
+    filter_S: Float[Array, "n_vert 3 3"]
+    colliders: tuple[Collider, ...]
+    gravity: Float[Array, "3"]
+    contact_thickness: Float[Array, ""]
+    area_scaling: str = eqx.field(static=True)
+
+    @property
+    def n_vertices(self) -> int:
+        return self.mesh.n_vertices
+
+    @property
+    def pinned(self) -> np.ndarray:
+        """``(n_vert,)`` bool: fully constrained vertices."""
+        return np.all(np.abs(np.asarray(self.filter_S)) < 1e-12, axis=(1, 2))
+
+
+def _indices(name, idx, n):
+    idx = np.atleast_1d(np.asarray(idx))
+    if idx.size == 0:
+        return idx.astype(np.int64)
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"{name} must be a 1-D array of vertex indices, got {idx!r}")
+    if idx.min() < 0 or idx.max() >= n:
+        raise ValueError(f"{name}: vertex indices must be in [0, {n}), got {idx.min()}..{idx.max()}")
+    return idx
+
+
+def _unit_rows(name, d, count):
+    d = np.broadcast_to(np.asarray(d, dtype=float), (count, 3))
+    nrm = np.linalg.norm(d, axis=1, keepdims=True)
+    if np.any(nrm == 0) or not np.all(np.isfinite(d)):
+        raise ValueError(f"{name} must be finite non-zero 3-vectors")
+    return d / nrm
+
+
+def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
+               line_constraints=None, colliders: Sequence[Collider] = (),
+               gravity=(0.0, 0.0, -9.81), contact_thickness: float = 2e-3,
+               area_scaling: str = "sqrt") -> ClothModel:
+    """Build a :class:`ClothModel`.
+
+    Args:
+        mesh: the cloth.
+        pins: vertex indices held fixed (full position constraint).
+        plane_constraints: ``(indices, normals)``: each vertex may move only in the
+            plane orthogonal to its normal (filter I − nnᵀ).
+        line_constraints: ``(indices, directions)``: each vertex may move only along
+            its direction (filter ddᵀ).
+        colliders: :class:`~clothjax.colliders.Plane`, ``Sphere`` or ``RoundTable``.
+        gravity: ``(3,)`` m/s².
+        contact_thickness: collision skin, m.
+        area_scaling: ``"sqrt"`` (thesis §3.1, default) or ``"baraff_witkin"``.
+
+    Self-collision is not handled.
+    """
+    if area_scaling not in AREA_SCALINGS:
+        raise ValueError(f"area_scaling must be one of {AREA_SCALINGS}, got {area_scaling!r}")
+    n = mesh.n_vertices
+    S = np.tile(np.eye(3), (n, 1, 1))
+    if plane_constraints is not None:
+        idx, nrm = plane_constraints
+        idx = _indices("plane_constraints indices", idx, n)
+        nrm = _unit_rows("plane_constraints normals", nrm, len(idx))
+        S[idx] = np.eye(3) - nrm[:, :, None] * nrm[:, None, :]
+    if line_constraints is not None:
+        idx, dirs = line_constraints
+        idx = _indices("line_constraints indices", idx, n)
+        dirs = _unit_rows("line_constraints directions", dirs, len(idx))
+        S[idx] = dirs[:, :, None] * dirs[:, None, :]
+    S[_indices("pins", pins, n)] = 0.0
+    gravity = np.asarray(gravity, dtype=float)
+    if gravity.shape != (3,) or not np.all(np.isfinite(gravity)):
+        raise ValueError(f"gravity must be a finite (3,) vector in m/s², got {gravity!r}")
+    if not np.isfinite(contact_thickness) or contact_thickness <= 0:
+        raise ValueError(f"contact_thickness must be a positive length (m), got {contact_thickness!r}")
+    for c in colliders:
+        if not isinstance(c, Collider):
+            raise ValueError(f"colliders must be clothjax.colliders.Collider objects, got {type(c)}")
+    structure = build_structure(np.asarray(mesh.faces), np.asarray(mesh.bend_quads), n)
+    return ClothModel(mesh=mesh, structure=structure, filter_S=jnp.asarray(S),
+                      colliders=tuple(colliders), gravity=jnp.asarray(gravity),
+                      contact_thickness=jnp.asarray(float(contact_thickness)),
+                      area_scaling=area_scaling)
+
+
+class State(eqx.Module):
+    """The evolving state.
+
+    x, v: ``(n_vert, 3)`` positions (m) and velocities (m/s).
+    t: time, s.
+    x_prev, v_prev: the previous step's x, v (BDF2 history), equal to x, v at start.
+    has_prev: whether x_prev/v_prev come from a real step.
+    contact_impulse: ``(n_vert,)`` normal contact impulse of the last step, N·s
+        (negative = adhesive, which releases the contact).
+    """
+
+    x: Float[Array, "n_vert 3"]
+    v: Float[Array, "n_vert 3"]
+    t: Float[Array, ""]
+    x_prev: Float[Array, "n_vert 3"]
+    v_prev: Float[Array, "n_vert 3"]
+    has_prev: Bool[Array, ""]
+    contact_impulse: Float[Array, " n_vert"]
+
+
+def initial_state(model_or_mesh, x=None, v=None, t: float = 0.0) -> State:
+    """A state at rest (or with the given ``x``, ``v``) at time ``t``."""
+    mesh = model_or_mesh.mesh if isinstance(model_or_mesh, ClothModel) else model_or_mesh
+    n = mesh.n_vertices
+    x = mesh.x_rest if x is None else jnp.asarray(x)
+    v = jnp.zeros((n, 3), x.dtype) if v is None else jnp.asarray(v, dtype=x.dtype)
+    for name, a in (("x", x), ("v", v)):
+        if a.shape != (n, 3):
+            raise ValueError(f"initial_state: {name} must have shape ({n}, 3), got {a.shape}")
+    return State(x=x, v=v, t=jnp.asarray(t, dtype=x.dtype), x_prev=x, v_prev=v,
+                 has_prev=jnp.asarray(False), contact_impulse=jnp.zeros((n,), x.dtype))
+
+
+class Control(eqx.Module):
+    """Scripted handles: vertices driven along piecewise-linear trajectories.
+
+    vertices: ``(n_handles,)`` int.
+    key_times: ``(n_keys,)`` s, increasing.
+    key_positions: ``(n_keys, n_handles, 3)`` m. Before the first / after the last
+        key the handle holds the end position.
+    """
+
+    vertices: Int[Array, " n_handles"]
+    key_times: Float[Array, " n_keys"]
+    key_positions: Float[Array, "n_keys n_handles 3"]
+
+    def position(self, t) -> Float[Array, "n_handles 3"]:
+        """Handle positions at time ``t`` (linear interpolation between keys)."""
+        kt = self.key_times
+        i = jnp.clip(jnp.searchsorted(kt, t, side="right") - 1, 0, kt.shape[0] - 2)
+        w = jnp.clip((t - kt[i]) / (kt[i + 1] - kt[i]), 0.0, 1.0)
+        return (1 - w) * self.key_positions[i] + w * self.key_positions[i + 1]
+
+
+def make_control(vertices, key_times, key_positions, *, n_vertices: int | None = None) -> Control:
+    """Validate and build a :class:`Control` (at least two keys)."""
+    vertices = np.atleast_1d(np.asarray(vertices))
+    key_times = np.asarray(key_times, dtype=float)
+    key_positions = np.asarray(key_positions, dtype=float)
+    if n_vertices is not None:
+        vertices = _indices("Control vertices", vertices, n_vertices)
+    if key_times.ndim != 1 or key_times.size < 2 or np.any(np.diff(key_times) <= 0):
+        raise ValueError("Control key_times must be a strictly increasing 1-D array of at least 2 times (s)")
+    if key_positions.shape != (key_times.size, vertices.size, 3):
+        raise ValueError(f"Control key_positions must have shape ({key_times.size}, {vertices.size}, 3), "
+                         f"got {key_positions.shape}")
+    if not np.all(np.isfinite(key_positions)):
+        raise ValueError("Control key_positions must be finite")
+    return Control(vertices=jnp.asarray(vertices, dtype=jnp.int32), key_times=jnp.asarray(key_times),
+                   key_positions=jnp.asarray(key_positions))
+
+
+def no_control() -> Control:
+    """A Control with no handles."""
+    return Control(vertices=jnp.zeros((0,), jnp.int32), key_times=jnp.asarray([0.0, 1.0]),
+                   key_positions=jnp.zeros((2, 0, 3)))

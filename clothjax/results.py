@@ -1,0 +1,27 @@
+"""Result codes of a rollout: failures are values inside jit (diffrax's RESULTS style).
+
+``simulate(..., throw=True)`` turns a failure into :class:`SimulationError` naming the
+step and the force term that became non-finite; ``throw=False`` returns the code, so
+one exploding walker of a vmapped batch does not kill the batch.
+"""
+
+from __future__ import annotations
+
+from .forces import FORCE_TERMS
+
+SUCCESS = 0
+NONFINITE = 1
+
+# What became non-finite first: the force terms, then the linear solve itself.
+FAILURE_TERMS = FORCE_TERMS + ("linear solve", "initial state")
+
+
+class SimulationError(RuntimeError):
+    """A rollout produced NaN or Inf."""
+
+
+def describe_failure(step: int, term: int, t: float) -> str:
+    name = FAILURE_TERMS[term] if 0 <= term < len(FAILURE_TERMS) else "unknown"
+    return (f"simulation became non-finite at step {step} (t = {t:.6g} s): the {name} "
+            f"{'force ' if term < len(FORCE_TERMS) else ''}term exploded. Try a smaller "
+            "timestep, larger damping, or check the parameters and initial state.")

@@ -1,0 +1,178 @@
+"""Fixed-step rollouts: a ``lax.scan`` over steps, differentiable in both modes."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .model import ClothModel, Control, State, no_control
+from .params import ClothParams
+from .results import FAILURE_TERMS, NONFINITE, SUCCESS, SimulationError, describe_failure
+from .step import SolverConfig, StepStats, step
+
+
+class Rollout(eqx.Module):
+    """What :func:`simulate` returns.
+
+    times: ``(n_frames,)`` s, the frame times t₀ + (k+1)·substeps·dt.
+    x, v: ``(n_frames, n_vert, 3)`` positions (m) and velocities (m/s) at the frames.
+    stats: :class:`~clothjax.step.StepStats` with ``(n_steps,)`` leaves.
+    final_state: the :class:`~clothjax.model.State` after the last step.
+    result: ``SUCCESS`` (0) or ``NONFINITE`` (1).
+    failed_step: first step whose result was non-finite (−1 if none); the state is
+        frozen at the last finite one from then on.
+    failed_term: index into :data:`~clothjax.results.FAILURE_TERMS` (−1 if none).
+    """
+
+    times: Float[Array, " n_frames"]
+    x: Float[Array, "n_frames n_vert 3"]
+    v: Float[Array, "n_frames n_vert 3"]
+    stats: StepStats
+    final_state: State
+    result: Int[Array, ""]
+    failed_step: Int[Array, ""]
+    failed_term: Int[Array, ""]
+
+    def save(self, path) -> None:
+        """Write frames, times, step statistics and result to an ``.npz`` (atomic)."""
+        from .export import save_npz
+
+        stats = {f"stats_{k}": np.asarray(getattr(self.stats, k))
+                 for k in StepStats.__dataclass_fields__}
+        save_npz(path, times=np.asarray(self.times), x=np.asarray(self.x), v=np.asarray(self.v),
+                 result=np.asarray(self.result), failed_step=np.asarray(self.failed_step),
+                 failed_term=np.asarray(self.failed_term), **stats)
+
+
+class _Carry(eqx.Module):
+    state: State
+    failed_step: Int[Array, ""]
+    failed_term: Int[Array, ""]
+    n_done: Int[Array, ""]
+
+
+def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
+    new, stats = step(model, params, carry.state, control, dt, cfg)
+    ok = (jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v))
+          & jnp.all(stats.finite_terms))
+    already = carry.failed_step >= 0
+    first_bad = jnp.argmin(stats.finite_terms)  # first False; all True -> points at 0
+    term = jnp.where(jnp.all(stats.finite_terms), FAILURE_TERMS.index("linear solve"), first_bad)
+    newly = ~ok & ~already
+    keep = ~ok | already
+    state = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), carry.state, new)
+    return _Carry(state=state,
+                  failed_step=jnp.where(newly, carry.n_done, carry.failed_step),
+                  failed_term=jnp.where(newly, term, carry.failed_term),
+                  n_done=carry.n_done + 1), stats
+
+
+def _largest_divisor_at_most(n: int, k: int) -> int:
+    for d in range(min(n, k), 0, -1):
+        if n % d == 0:
+            return d
+    return 1
+
+
+def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, checkpoint_every):
+    one_step = jax.checkpoint(
+        lambda carry: _guarded_step(model, params, control, dt, cfg, carry))
+
+    def frame(carry, _):
+        carry, stats = jax.lax.scan(lambda c, __: one_step(c), carry, None, length=substeps)
+        return carry, (carry.state.x, carry.state.v, carry.state.t, stats)
+
+    init_ok = jnp.all(jnp.isfinite(state0.x)) & jnp.all(jnp.isfinite(state0.v))
+    carry = _Carry(state=state0, failed_step=jnp.where(init_ok, -1, 0),
+                   failed_term=jnp.where(init_ok, -1, len(FAILURE_TERMS) - 1),
+                   n_done=jnp.zeros((), jnp.int32))
+    if checkpoint_every is None:
+        carry, out = jax.lax.scan(frame, carry, None, length=n_frames)
+    else:
+        # Two-level checkpointing: only chunk-boundary carries are kept for reverse
+        # mode; each chunk is recomputed (its steps are themselves checkpointed).
+        chunk = _largest_divisor_at_most(n_frames, checkpoint_every)
+
+        @jax.checkpoint
+        def chunk_body(c, _):
+            return jax.lax.scan(frame, c, None, length=chunk)
+
+        carry, out = jax.lax.scan(chunk_body, carry, None, length=n_frames // chunk)
+        out = jax.tree_util.tree_map(lambda a: a.reshape((n_frames,) + a.shape[2:]), out)
+    xs, vs, ts, stats = out
+    stats = jax.tree_util.tree_map(lambda a: a.reshape((n_frames * substeps,) + a.shape[2:]), stats)
+    result = jnp.where(carry.failed_step >= 0, NONFINITE, SUCCESS)
+    return Rollout(times=ts, x=xs, v=vs, stats=stats, final_state=carry.state, result=result,
+                   failed_step=carry.failed_step, failed_term=carry.failed_term)
+
+
+_rollout_jit = eqx.filter_jit(_rollout)
+
+
+def simulate(model: ClothModel, params: ClothParams, state0: State, control: Control | None = None,
+             *, dt, n_frames: int, substeps: int = 1, solver: SolverConfig = SolverConfig(),
+             checkpoint_every: int | None = None, throw: bool = True) -> Rollout:
+    """Roll the cloth forward with fixed steps of ``dt`` seconds.
+
+    Args:
+        model, params, state0: the cloth (see :func:`~clothjax.model.make_model`,
+            :class:`~clothjax.params.ClothParams`, :func:`~clothjax.model.initial_state`).
+        control: scripted handles (:func:`~clothjax.model.make_control`), or None.
+        dt: the step, s (an array is fine: it is traced, so sweeping it does not
+            recompile, and it can be differentiated).
+        n_frames: number of output frames.
+        substeps: steps per frame; frames are at t₀ + (k+1)·substeps·dt, so several
+            substeps can fall in each capture frame.
+        solver: :class:`~clothjax.step.SolverConfig`.
+        checkpoint_every: for reverse mode over long rollouts, keep only every
+            ``checkpoint_every``-th frame's state and recompute the rest (memory
+            O(n_frames/checkpoint_every + checkpoint_every·substeps) states). Each
+            step is always rematerialised in reverse mode.
+        throw: raise :class:`~clothjax.results.SimulationError` on NaN/Inf (naming the
+            step and force term); with ``throw=False`` inspect ``Rollout.result``.
+
+    Works under ``jax.grad``, ``jax.jvp``, ``jax.jacfwd`` and ``jax.vmap`` with
+    respect to ``params``, ``state0`` and ``dt``.
+    """
+    if int(n_frames) != n_frames or n_frames < 1:
+        raise ValueError(f"simulate: n_frames must be a positive integer, got {n_frames!r}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"simulate: substeps must be a positive integer, got {substeps!r}")
+    if checkpoint_every is not None and (int(checkpoint_every) != checkpoint_every or checkpoint_every < 1):
+        raise ValueError(f"simulate: checkpoint_every must be a positive integer or None, got {checkpoint_every!r}")
+    if not isinstance(solver, SolverConfig):
+        raise ValueError("simulate: solver must be a clothjax.SolverConfig")
+    if not isinstance(dt, jax.core.Tracer):
+        dt_arr = np.asarray(dt, dtype=float)
+        if dt_arr.shape != () or not np.isfinite(dt_arr) or dt_arr <= 0:
+            raise ValueError(f"simulate: dt must be a positive finite time step in seconds, got {dt!r}")
+    if state0.x.shape != (model.n_vertices, 3):
+        raise ValueError(f"simulate: state0.x has shape {state0.x.shape}, the model has "
+                         f"{model.n_vertices} vertices")
+    control = no_control() if control is None else control
+    dt = jnp.asarray(dt, dtype=state0.x.dtype)
+    out = _rollout_jit(model, params, state0, control, dt, n_frames=int(n_frames),
+                       substeps=int(substeps), cfg=solver,
+                       checkpoint_every=None if checkpoint_every is None else int(checkpoint_every))
+    if throw:
+        out = _raise_on_failure(out)
+    return out
+
+
+def _raise_on_failure(out: Rollout) -> Rollout:
+    try:
+        failed_step = int(out.failed_step)
+    except jax.errors.ConcretizationTypeError:
+        # Inside a user's jit/grad: the step number is not known on the host here.
+        msgs = ["simulation became non-finite: the " + t + " term exploded (run with "
+                "throw=False outside jit to get the step)" for t in FAILURE_TERMS]
+        return eqx.branched_error_if(out, out.failed_step >= 0, jnp.maximum(out.failed_term, 0), msgs)
+    if failed_step >= 0:
+        t = float(out.stats.t[failed_step]) if failed_step < out.stats.t.shape[0] else 0.0
+        raise SimulationError(describe_failure(failed_step, int(out.failed_term), t))
+    return out

@@ -1,0 +1,159 @@
+"""One implicit step: assemble, constrain, MPCG-solve, update (B&W 1998 §5–6)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .colliders import nearest_contact
+from .forces import element_terms, vertex_masses
+from .integrators import INTEGRATORS, coefficients
+from .model import ClothModel, Control, State
+from .mpcg import filtered_solve
+from .sparse import assemble, element_matvec, matvec
+from .stretch_shear import stretch_magnitudes
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverConfig:
+    """Static solver options (hashable).
+
+    integrator: ``"backward_euler"`` (default, B&W), ``"bdf2"`` or ``"midpoint"``.
+    cg_tol: MPCG relative tolerance ε (thesis Table 3.1: 0.01).
+    cg_max_iter: MPCG iteration cap.
+    method: ``"mpcg"`` or ``"dense"`` (direct solve, tiny meshes only).
+    """
+
+    integrator: str = "backward_euler"
+    cg_tol: float = 1e-2
+    cg_max_iter: int = 1500
+    method: str = "mpcg"
+
+    def __post_init__(self):
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"SolverConfig.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        if not (0 < self.cg_tol < 1):
+            raise ValueError(f"SolverConfig.cg_tol must be in (0, 1), got {self.cg_tol!r}")
+        if int(self.cg_max_iter) != self.cg_max_iter or self.cg_max_iter < 1:
+            raise ValueError(f"SolverConfig.cg_max_iter must be a positive integer, got {self.cg_max_iter!r}")
+        if self.method not in ("mpcg", "dense"):
+            raise ValueError(f"SolverConfig.method must be 'mpcg' or 'dense', got {self.method!r}")
+
+
+class StepStats(eqx.Module):
+    """Statistics of one step (scalars; stacked to ``(n_steps,)`` by a rollout).
+
+    Energies (J) are those of the state at the *start* of the step, time ``t``.
+    """
+
+    t: Float[Array, ""]
+    e_stretch: Float[Array, ""]
+    e_shear: Float[Array, ""]
+    e_bend: Float[Array, ""]
+    e_kinetic: Float[Array, ""]
+    e_gravity: Float[Array, ""]
+    cg_iterations: Int[Array, ""]
+    cg_residual: Float[Array, ""]
+    cg_converged: Bool[Array, ""]
+    n_contacts: Int[Array, ""]
+    max_stretch_change: Float[Array, ""]
+    finite_terms: Bool[Array, " 7"]
+
+    @property
+    def e_total(self):
+        return self.e_stretch + self.e_shear + self.e_bend + self.e_kinetic + self.e_gravity
+
+
+def _constraints(model: ClothModel, control: Control, state: State, lin, h):
+    """Filter S, prescribed changes z and the contact set for this step."""
+    x, v = state.x, state.v
+    eye = jnp.eye(3, dtype=x.dtype)
+    S = model.filter_S.astype(x.dtype)
+    v_target = jnp.zeros_like(v)   # constrained directions of pins/planes/lines: at rest
+    free = jnp.all(jnp.abs(S - eye) < 1e-12, axis=(1, 2))
+
+    # Scripted handles land exactly on their trajectory: x_base + c v' = p(t + h).
+    hv = control.vertices
+    if hv.shape[0]:
+        p = control.position(state.t + h).astype(x.dtype)
+        S = S.at[hv].set(0.0)
+        v_target = v_target.at[hv].set((p - lin.x_base[hv]) / lin.c)
+        free = free.at[hv].set(False)
+
+    contact = jnp.zeros(x.shape[0], bool)
+    normal = jnp.zeros_like(x)
+    mu = jnp.zeros(x.shape[0], x.dtype)
+    if model.colliders:
+        phi, normal, mu = nearest_contact(model.colliders, x)
+        vn = jnp.sum(v * normal, axis=1)
+        J_prev = state.contact_impulse
+        contact = (free & (phi < model.contact_thickness)
+                   & ((vn < 0) | (J_prev > 0)) & ~(J_prev < 0))
+        # Normal speed that returns the vertex to the skin φ = thickness in one step.
+        gap = model.contact_thickness - phi - jnp.sum((lin.x_base - x) * normal, axis=1)
+        vn_target = jnp.maximum(gap, 0.0) / lin.c
+        nn = normal[:, :, None] * normal[:, None, :]
+        S = jnp.where(contact[:, None, None], eye - nn, S)
+        v_target = jnp.where(contact[:, None], vn_target[:, None] * normal, v_target)
+    z = jnp.einsum("nab,nb->na", eye - S, v_target - v)
+    return S, z, contact, normal, mu
+
+
+def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
+    """Advance ``state`` by ``dt`` seconds; returns ``(new_state, StepStats)``."""
+    mesh, st = model.mesh, model.structure
+    x, v = state.x, state.v
+    h = jnp.asarray(dt, x.dtype)
+    terms = element_terms(mesh, params, x, v, model.gravity.astype(x.dtype), model.area_scaling)
+    m = vertex_masses(mesh, params).astype(x.dtype)
+    lin = coefficients(cfg.integrator, state, h)
+
+    # A = M − α h D − β h² K  (B&W eq. 16 and its BDF2/midpoint variants).
+    a, b = lin.alpha * h, lin.beta * h * h
+    tri_mats = -(a * terms.D_tri + b * terms.K_tri)
+    bend_mats = -(a * terms.D_bend + b * terms.K_bend)
+    eye = jnp.eye(3, dtype=x.dtype)
+    blocks = assemble(st, m[:, None, None] * eye, tri_mats, bend_mats)
+    A_mv = lambda y: matvec(st, blocks, y)
+    A_diag = blocks.reshape(-1, 3, 3)[st.diag_slot]
+    Ku = element_matvec(mesh.faces, mesh.bend_quads, terms.K_tri, terms.K_bend, lin.u)
+    rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
+
+    S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
+    dv, info = filtered_solve(A_mv, A_diag, rhs, S, z, tol=cfg.cg_tol, max_iter=cfg.cg_max_iter,
+                              method=cfg.method)
+    v_new = v + dv
+    impulse = jnp.zeros_like(m)
+    if model.colliders:
+        # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s.
+        J_n = jnp.where(contact, jnp.sum((A_mv(dv) - rhs) * normal, axis=1), 0.0)
+        vn = jnp.sum(v_new * normal, axis=1, keepdims=True)
+        vt = v_new - vn * normal
+        vt_norm = jnp.sqrt(jnp.sum(vt * vt, axis=1) + 1e-30)
+        keep = jnp.clip(1.0 - mu * jnp.maximum(J_n, 0.0) / (m * vt_norm), 0.0, 1.0)
+        v_new = jnp.where(contact[:, None], vn * normal + keep[:, None] * vt, v_new)
+        impulse = J_n
+    x_new = lin.x_base + lin.c * v_new
+
+    faces = mesh.faces
+    sm = lambda y: jax.vmap(stretch_magnitudes)(y[faces], mesh.tri_duv_inv)
+    dstretch = jnp.max(jnp.abs(sm(x_new) - sm(x))) if faces.shape[0] else jnp.zeros((), x.dtype)
+    solve_ok = jnp.all(jnp.isfinite(dv))
+    stats = StepStats(
+        t=state.t,
+        e_stretch=jnp.sum(terms.e_stretch), e_shear=jnp.sum(terms.e_shear),
+        e_bend=jnp.sum(terms.e_bend),
+        e_kinetic=0.5 * jnp.sum(m[:, None] * v * v),
+        e_gravity=-jnp.sum(m[:, None] * x * model.gravity.astype(x.dtype)),
+        cg_iterations=info.iterations, cg_residual=info.residual,
+        cg_converged=info.converged, n_contacts=jnp.sum(contact),
+        max_stretch_change=dstretch,
+        finite_terms=jnp.concatenate([terms.finite, solve_ok[None]]),
+    )
+    new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
+                      has_prev=jnp.asarray(True), contact_impulse=impulse)
+    return new_state, stats
