@@ -1,4 +1,4 @@
-"""Bend condition of one pair of adjacent triangles (thesis §3.1, B&W 1998 §4.4).
+"""Bend condition of pairs of adjacent triangles (thesis §3.1, B&W 1998 §4.4).
 
 For the quad ``(e0, e1, p0, p1)`` (shared edge e0→e1; triangle (e0, e1, p0) and
 triangle (e1, e0, p1), both counter-clockwise in (u,v)), with edge e = x_e1 − x_e0 and
@@ -11,25 +11,20 @@ cos θ = n̂_0·n̂_1 (B&W §4.4). Since atan2 is unchanged by a common positive
 θ = atan2((n_0 × n_1)·e, ‖e‖·n_0·n_1), which avoids normalising the normals and
 is smooth wherever the triangles are not degenerate. C = θ is independent of area
 (B&W's argument, kept by the thesis); E = k_b/2·θ². The rest angle is 0 (flat).
+
+Positions are ``(4 vertices, 3, *batch)`` arrays; everything is element-wise.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+
+from . import vec3
 
 
-def dihedral_angle(x_quad: Float[Array, "4 3"]) -> Float[Array, ""]:
-    """Signed dihedral angle θ (radians) across the shared edge of a bend quad."""
-    x_e0, x_e1, x_p0, x_p1 = x_quad
-    e = x_e1 - x_e0
-    n0 = jnp.cross(e, x_p0 - x_e0)
-    n1 = jnp.cross(x_p1 - x_e0, e)
-    sin_term = jnp.dot(jnp.cross(n0, n1), e)
-    cos_term = jnp.linalg.norm(e) * jnp.dot(n0, n1)
-    return jnp.arctan2(sin_term, cos_term)
-
-
-def bend_condition(x_quad: Float[Array, "4 3"]) -> Float[Array, "1"]:
-    """``(1,)`` bend condition C = θ (radians)."""
-    return dihedral_angle(x_quad)[None]
+def dihedral_angle(X):
+    """Signed dihedral angle θ (radians) across the shared edge of each bend quad."""
+    e = X[1] - X[0]
+    n0 = vec3.cross(e, X[2] - X[0])
+    n1 = vec3.cross(X[3] - X[0], e)
+    return jnp.arctan2(vec3.dot(vec3.cross(n0, n1), e), vec3.norm(e) * vec3.dot(n0, n1))

@@ -2,22 +2,47 @@
 
 Every internal force follows B&W 1998 eq. (7)/(11) from a condition function C:
 
-    E   = k/2 · CᵀC                                 (thesis eq. 3.1)
+    E   = k/2 · CᵀC                                      (thesis eq. 3.1)
     f   = −∂E/∂x = −k (∂C/∂x)ᵀ C
     ∂f/∂x = −k [ (∂C/∂x)ᵀ(∂C/∂x) + Σ_i C_i ∂²C_i/∂x² ]   (exact, symmetric)
-    d   = −k_d (∂C/∂x)ᵀ Ċ,   Ċ = Σ_m (∂C/∂x_m)ᵀ ẋ_m     (thesis §3.1 corrected Ċ)
+    d   = −k_d (∂C/∂x)ᵀ Ċ,   Ċ = Σ_m (∂C/∂x_m)ᵀ ẋ_m      (thesis §3.1's corrected Ċ)
     ∂d/∂v = −k_d (∂C/∂x)ᵀ(∂C/∂x)
 
 B&W §5.2 drop the non-symmetric ∂d/∂x = −k_d Σ_i Ċ_i ∂²C_i/∂x² from the implicit
-solve; so do we (it is returned by nothing and enters no solve). The condition
-Jacobians and Hessians are exact, taken by forward-mode autodiff of the condition
-functions in :mod:`clothjax.stretch_shear` and :mod:`clothjax.bend`.
+solve; so do we.
 
-Air drag (B&W §4.5 style, as in the thesis' simulator): each triangle feels
+**Stretch and shear, in closed form.** With w_u = Σ_i cu_i x_i, w_v = Σ_i cv_i x_i
+(cu, cv from D⁻¹, see :func:`uv_weights`) and s the area factor:
+
+    ∂C_u/∂x_i = s cu_i ŵ_u,              ∂²C_u/∂x_i∂x_j = s cu_i cu_j (I − ŵ_uŵ_uᵀ)/‖w_u‖
+    ∂C_s/∂x_i = g_i = s(cu_i w_v + cv_i w_u),  ∂²C_s/∂x_i∂x_j = s(cu_i cv_j + cv_i cu_j) I
+
+so the 3×3 block (i, j) of −∂f/∂x is
+cu_i cu_j M_u + cv_i cv_j M_v + k_sh g_i g_jᵀ + m_s (cu_i cv_j + cv_i cu_j) I with
+M_u = k_st[s² ŵ_uŵ_uᵀ + s C_u (I − ŵ_uŵ_uᵀ)/‖w_u‖] and m_s = k_sh s C_s.
+
+**Bend, in closed form.** With e = x_e1 − x_e0, n_0, n_1 as in :mod:`clothjax.bend`,
+a_k = n_k/‖n_k‖², ℓ = ‖e‖ and t_k = (x_pk − x_e0)·ê, the gradient is
+∇θ = α ⊗ a_0 + β ⊗ a_1 with per-vertex weights α = (ℓ − t_0, t_0, −ℓ, 0) and
+β = (ℓ − t_1, t_1, 0, −ℓ) over (e0, e1, p0, p1) (Bridson et al. 2003's bending
+modes). Differentiating once more,
+
+    ∂²θ/∂x_v∂x_w = α_v Q_0 N0_w + β_v Q_1 N1_w + a_0 (∂α_v/∂x_w)ᵀ + a_1 (∂β_v/∂x_w)ᵀ,
+
+with Q_k = (I − 2 n̂_k n̂_kᵀ)/‖n_k‖² = ∂a_k/∂n_k and N_kw = ∂n_k/∂x_w the skew
+matrices N0 = ([x_p0 − x_e1]×, −[x_p0 − x_e0]×, [e]×, 0),
+N1 = ([x_e1 − x_p1]×, [x_p1 − x_e0]×, 0, −[e]×); ∂ℓ/∂x = (−ê, ê, 0, 0) and
+∂t_k/∂x = (−ê − P d_k/ℓ, P d_k/ℓ, ê·[k = 0], ê·[k = 1]), P = I − êêᵀ. The result is
+symmetrised. Tests check both closed forms against autodiff and finite differences.
+
+Air drag (B&W-style, as in the thesis' simulator): each triangle feels
 f = −k_a·a·(n̂ᵀv̄)n̂ with v̄ the mean of its vertex velocities, shared equally by its
 three vertices; its velocity Jacobian −k_a·a/9·n̂n̂ᵀ couples every vertex pair. The
 dependence of n̂ on x is not linearised (as B&W). Gravity is f = m g with lumped
 masses m = ρ·Σa/3.
+
+Element matrices are arrays ``M[i, a, j, b, *batch]`` (local vertices i, j and
+components a, b) with the batch axes last: element-wise code that XLA runs fast on CPU.
 """
 
 from __future__ import annotations
@@ -28,83 +53,56 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .bend import bend_condition
-from .stretch_shear import shear_condition, stretch_condition
+from . import layout as lay
+from . import vec3
+from .bend import dihedral_angle
+from .stretch_shear import area_factor, conditions, deformation, uv_weights
 
 # Force terms, in the order of ``ElementTerms.finite`` (used to name an exploding term).
 FORCE_TERMS = ("stretch", "shear", "bend", "damping", "drag", "gravity")
 
 
+class TriangleFactors(NamedTuple):
+    """Per-triangle quantities from which forces and Jacobian blocks are built
+    (vectors ``(3, *batch)``, per-vertex weights ``(3, *batch)``)."""
+
+    cu: jax.Array
+    cv: jax.Array
+    s: jax.Array
+    C: tuple          # (C_u, C_v, C_s)
+    wu_hat: jax.Array
+    wv_hat: jax.Array
+    wu_len: jax.Array
+    wv_len: jax.Array
+    g: jax.Array      # (3 vertices, 3, *batch): ∂C_s/∂x_i
+    n_hat: jax.Array
+    area: jax.Array
+
+
+class BendFactors(NamedTuple):
+    """Per-quad θ, ∇θ ``(4, 3, *batch)`` and the symmetrised ∇²θ ``(4, 3, 4, 3, *batch)``."""
+
+    theta: jax.Array
+    grad: jax.Array
+    hess: jax.Array
+
+
 class ElementTerms(NamedTuple):
-    """Forces and Jacobian blocks at one state.
+    """Forces and the factors of the Jacobian blocks at one state.
 
     f: ``(n_vert, 3)`` total force (elastic + damping + drag + gravity), N.
-    K_tri: ``(n_tri, 9, 9)`` ∂f/∂x of stretch + shear, N/m.
-    D_tri: ``(n_tri, 9, 9)`` ∂f/∂v of stretch/shear damping and drag, N·s/m.
-    K_bend, D_bend: ``(n_edge, 12, 12)`` the same for bending.
-    e_stretch, e_shear: ``(n_tri,)`` element energies, J.   e_bend: ``(n_edge,)``, J.
+    tri, bend: :class:`TriangleFactors`, :class:`BendFactors` (in the model's layouts).
+    e_stretch, e_shear, e_bend: element energies (J), in the model's layouts.
     finite: ``(len(FORCE_TERMS),)`` bool, whether each force term is finite everywhere.
     """
 
     f: Float[Array, "n_vert 3"]
-    K_tri: Float[Array, "n_tri 9 9"]
-    D_tri: Float[Array, "n_tri 9 9"]
-    K_bend: Float[Array, "n_edge 12 12"]
-    D_bend: Float[Array, "n_edge 12 12"]
-    e_stretch: Float[Array, " n_tri"]
-    e_shear: Float[Array, " n_tri"]
-    e_bend: Float[Array, " n_edge"]
+    tri: TriangleFactors
+    bend: BendFactors
+    e_stretch: Array
+    e_shear: Array
+    e_bend: Array
     finite: Bool[Array, " 6"]
-
-
-def _condition_derivatives(cond, xf):
-    """C, ∂C/∂x and ∂²C/∂x² of a small vector condition function at ``xf``."""
-    C = cond(xf)
-    J = jax.jacfwd(cond)(xf)
-    H = jax.jacfwd(jax.jacfwd(cond))(xf)
-    return C, J, H
-
-
-def _triangle(x_e, v_e, duv_inv, area, params, area_scaling):
-    xf, vf = x_e.reshape(9), v_e.reshape(9)
-
-    def cond(y):
-        y = y.reshape(3, 3)
-        return jnp.concatenate([
-            stretch_condition(y, duv_inv, area, params.b_u, params.b_v, area_scaling),
-            shear_condition(y, duv_inv, area, area_scaling)])
-
-    C, J, H = _condition_derivatives(cond, xf)
-    k = jnp.stack([params.k_stretch, params.k_stretch, params.k_shear])
-    kd = jnp.stack([params.d_stretch, params.d_stretch, params.d_shear])
-    f_stretch = -J[:2].T @ (k[:2] * C[:2])
-    f_shear = -J[2] * (k[2] * C[2])
-    K = -(J.T @ (k[:, None] * J) + jnp.einsum("i,ipq->pq", k * C, H))
-    Cdot = J @ vf
-    f_damp = -J.T @ (kd * Cdot)
-    D = -(J.T @ (kd[:, None] * J))
-
-    # Air drag on the triangle's rest area a along its current unit normal.
-    n = jnp.cross(x_e[1] - x_e[0], x_e[2] - x_e[0])
-    n_hat = n / jnp.linalg.norm(n)
-    v_mean = jnp.mean(v_e, axis=0)
-    f_drag = jnp.tile(-params.k_drag * area * jnp.dot(n_hat, v_mean) * n_hat / 3.0, 3)
-    D_drag = jnp.kron(jnp.ones((3, 3)), -params.k_drag * area / 9.0 * jnp.outer(n_hat, n_hat))
-
-    e_st = 0.5 * params.k_stretch * (C[0] ** 2 + C[1] ** 2)
-    e_sh = 0.5 * params.k_shear * C[2] ** 2
-    return (f_stretch, f_shear, f_damp, f_drag, K, D + D_drag, e_st, e_sh)
-
-
-def _bend(x_q, v_q, params):
-    xf, vf = x_q.reshape(12), v_q.reshape(12)
-    cond = lambda y: bend_condition(y.reshape(4, 3))
-    C, J, H = _condition_derivatives(cond, xf)
-    f_el = -params.k_bend * C[0] * J[0]
-    K = -params.k_bend * (jnp.outer(J[0], J[0]) + C[0] * H[0])
-    f_damp = -params.d_bend * (J[0] @ vf) * J[0]
-    D = -params.d_bend * jnp.outer(J[0], J[0])
-    return f_el, f_damp, K, D, 0.5 * params.k_bend * C[0] ** 2
 
 
 def vertex_masses(mesh, params) -> Float[Array, " n_vert"]:
@@ -112,45 +110,163 @@ def vertex_masses(mesh, params) -> Float[Array, " n_vert"]:
     return params.density * mesh.vertex_area
 
 
-def _scatter(n, idx, vals):
-    return jnp.zeros((n, 3), vals.dtype).at[idx.reshape(-1)].add(vals.reshape(-1, 3))
+def _outer(a, b):
+    """``(3, *B), (3, *B) -> (3, 3, *B)``."""
+    return a[:, None] * b[None, :]
 
 
-def element_terms(mesh, params, x, v, gravity, area_scaling: str = "sqrt") -> ElementTerms:
-    """All forces, element Jacobian blocks and element energies at ``(x, v)``.
+def triangle_factors(X, duv_inv, area, params, area_scaling) -> TriangleFactors:
+    cu, cv = uv_weights(duv_inv)
+    w_u, w_v = deformation(X, duv_inv)
+    lu, lv = vec3.norm(w_u), vec3.norm(w_v)
+    s = area_factor(area, area_scaling)
+    C = (s * (lu - params.b_u), s * (lv - params.b_v), s * vec3.dot(w_u, w_v))
+    g = s * (cu[:, None] * w_v[None] + cv[:, None] * w_u[None])
+    nrm = vec3.cross(X[1] - X[0], X[2] - X[0])
+    return TriangleFactors(cu=cu, cv=cv, s=s, C=C, wu_hat=w_u / lu, wv_hat=w_v / lv, wu_len=lu,
+                           wv_len=lv, g=g, n_hat=nrm / vec3.norm(nrm), area=area)
+
+
+def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight):
+    """``(3, 3, 3, 3, *batch)`` element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
+    stretch, shear, their damping and drag (drag enters with ``d_weight``)."""
+    s = tf.s
+    eye = vec3.eye_like(tf.wu_hat)
+
+    def stretch_matrix(w_hat, length, C):
+        # k_w·k_st[s² ŵŵᵀ + s C (I − ŵŵᵀ)/‖w‖] + d_w·d_st s² ŵŵᵀ
+        c_outer = k_weight * params.k_stretch * (s * s - s * C / length) + d_weight * params.d_stretch * s * s
+        return c_outer * _outer(w_hat, w_hat) + (k_weight * params.k_stretch * s * C / length) * eye
+
+    Mu = stretch_matrix(tf.wu_hat, tf.wu_len, tf.C[0])
+    Mv = stretch_matrix(tf.wv_hat, tf.wv_len, tf.C[1])
+    c_g = k_weight * params.k_shear + d_weight * params.d_shear
+    c_s = k_weight * params.k_shear * s * tf.C[2]
+    drag = (d_weight * params.k_drag * tf.area / 9.0) * _outer(tf.n_hat, tf.n_hat)
+    cu, cv, g = tf.cu, tf.cv, tf.g
+    uu, vv = _outer(cu, cu), _outer(cv, cv)
+    uv = _outer(cu, cv) + _outer(cv, cu)
+    # [i, a, j, b]
+    return (uu[:, None, :, None] * Mu[None, :, None, :] + vv[:, None, :, None] * Mv[None, :, None, :]
+            + c_g * g[:, :, None, None] * g[None, None, :, :]
+            + (c_s * uv)[:, None, :, None] * eye[None, :, None, :] + drag[None, :, None, :])
+
+
+def bend_factors(X) -> BendFactors:
+    """θ, its gradient and its Hessian in closed form (see the module docstring)."""
+    e = X[1] - X[0]
+    d0, d1 = X[2] - X[0], X[3] - X[0]
+    n0, n1 = vec3.cross(e, d0), vec3.cross(d1, e)
+    l = vec3.norm(e)
+    e_hat = e / l
+    q0, q1 = vec3.dot(n0, n0), vec3.dot(n1, n1)
+    a0, a1 = n0 / q0, n1 / q1
+    t0, t1 = vec3.dot(d0, e_hat), vec3.dot(d1, e_hat)
+    zero = jnp.zeros_like(l)
+    alpha = jnp.stack([l - t0, t0, -l, zero])
+    beta = jnp.stack([l - t1, t1, zero, -l])
+    grad = alpha[:, None] * a0[None] + beta[:, None] * a1[None]  # (4, 3, *B)
+
+    z3 = jnp.zeros_like(e)
+    eye = vec3.eye_like(e)
+    # ∂n_k/∂x_w = [r_kw]× ; Q_k = ∂a_k/∂n_k = (I − 2 n̂n̂ᵀ)/‖n‖².
+    N0 = jnp.stack([X[2] - X[1], -d0, e, z3])
+    N1 = jnp.stack([X[1] - X[3], d1, z3, -e])
+    Q0 = eye / q0 - 2.0 * _outer(n0, n0) / (q0 * q0)
+    Q1 = eye / q1 - 2.0 * _outer(n1, n1) / (q1 * q1)
+    QN0 = jnp.stack([vec3.matmul(Q0, vec3.skew(N0[w])) for w in range(4)], axis=1)  # [a, w, b]
+    QN1 = jnp.stack([vec3.matmul(Q1, vec3.skew(N1[w])) for w in range(4)], axis=1)
+    P = lambda d: (d - vec3.dot(d, e_hat) * e_hat) / l
+    Pd0, Pd1 = P(d0), P(d1)
+    dl = jnp.stack([-e_hat, e_hat, z3, z3])                 # [w, b]
+    dt0 = jnp.stack([-e_hat - Pd0, Pd0, e_hat, z3])
+    dt1 = jnp.stack([-e_hat - Pd1, Pd1, z3, e_hat])
+    z43 = jnp.zeros_like(dl)
+    dalpha = jnp.stack([dl - dt0, dt0, -dl, z43])           # [v, w, b]
+    dbeta = jnp.stack([dl - dt1, dt1, z43, -dl])
+    # H[v, a, w, b] = α_v (Q0 N0_w)_ab + β_v (Q1 N1_w)_ab + a0_a ∂α_v/∂x_wb + a1_a ∂β_v/∂x_wb
+    H = (alpha[:, None, None, None] * QN0[None] + beta[:, None, None, None] * QN1[None]
+         + a0[None, :, None, None] * dalpha[:, None] + a1[None, :, None, None] * dbeta[:, None])
+    Hs = 0.5 * (H + jnp.moveaxis(H, (0, 1), (2, 3)))
+    return BendFactors(theta=dihedral_angle(X), grad=grad, hess=Hs)
+
+
+def bend_blocks(bf: BendFactors, params, k_weight, d_weight):
+    """``(4, 3, 4, 3, *batch)`` element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
+    bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ."""
+    c_g = k_weight * params.k_bend + d_weight * params.d_bend
+    c_h = k_weight * params.k_bend * bf.theta
+    g = bf.grad
+    return c_g * g[:, :, None, None] * g[None, None] + c_h * bf.hess
+
+
+def _contract(J, V):
+    """Σ_i Σ_a J[i, a] V[i, a] for ``(m, 3, *batch)`` arrays."""
+    return sum(vec3.dot(J[i], V[i]) for i in range(J.shape[0]))
+
+
+def element_terms(model, params, x, v) -> ElementTerms:
+    """All forces, Jacobian factors and element energies at ``(x, v)``.
 
     Args:
-        mesh: the :class:`~clothjax.mesh.Mesh`.
+        model: the :class:`~clothjax.model.ClothModel` (mesh, layouts, gravity, scaling).
         params: :class:`~clothjax.params.ClothParams`.
         x, v: ``(n_vert, 3)`` positions (m) and velocities (m/s).
-        gravity: ``(3,)`` acceleration, m/s².
-        area_scaling: ``"sqrt"`` (thesis §3.1) or ``"baraff_witkin"``.
+
+    Element-wise outputs (factors, energies) are in the model's element layouts;
+    :func:`clothjax.layout.to_elements` maps them to element order.
     """
     n = x.shape[0]
-    faces, quads = mesh.faces, mesh.bend_quads
-    tri = jax.vmap(_triangle, in_axes=(0, 0, 0, 0, None, None))(
-        x[faces], v[faces], mesh.tri_duv_inv, mesh.tri_area, params, area_scaling)
-    f_st, f_sh, f_dt, f_dr, K_tri, D_tri, e_st, e_sh = tri
-    bnd = jax.vmap(_bend, in_axes=(0, 0, None))(x[quads], v[quads], params)
-    f_b, f_db, K_b, D_b, e_b = bnd
-    f_g = vertex_masses(mesh, params)[:, None] * gravity
-    f = (_scatter(n, faces, f_st + f_sh + f_dt + f_dr) + _scatter(n, quads, f_b + f_db) + f_g)
+    TL, BL = model.tri_layout, model.bend_layout
+    tf = triangle_factors(lay.gather(TL, x), model.tri_duv_inv, model.tri_area, params,
+                          model.area_scaling)
+    V = lay.gather(TL, v)
+    C_u, C_v, C_s = tf.C
+    # Stretch: f_i = −k_st (C_u s cu_i ŵ_u + C_v s cv_i ŵ_v); shear: f_i = −k_sh C_s g_i.
+    Ju = tf.s * tf.cu[:, None] * tf.wu_hat[None]
+    Jv = tf.s * tf.cv[:, None] * tf.wv_hat[None]
+    f_st = -params.k_stretch * (C_u * Ju + C_v * Jv)
+    f_sh = -params.k_shear * C_s * tf.g
+    f_dt = -(params.d_stretch * (_contract(Ju, V) * Ju + _contract(Jv, V) * Jv)
+             + params.d_shear * _contract(tf.g, V) * tf.g)
+    v_mean = (V[0] + V[1] + V[2]) / 3.0
+    fd = (-params.k_drag * tf.area * vec3.dot(tf.n_hat, v_mean) / 3.0) * tf.n_hat
+    f_dr = jnp.broadcast_to(fd[None], f_st.shape)
+
+    bf = bend_factors(lay.gather(BL, x))
+    f_b = -params.k_bend * bf.theta * bf.grad
+    f_db = -params.d_bend * _contract(bf.grad, lay.gather(BL, v)) * bf.grad
+
+    f_st, f_sh, f_dt, f_dr = (lay.mask(TL, c) for c in (f_st, f_sh, f_dt, f_dr))
+    f_b, f_db = lay.mask(BL, f_b), lay.mask(BL, f_db)
+    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+    f = lay.scatter(TL, f_st + f_sh + f_dt + f_dr, n) + lay.scatter(BL, f_b + f_db, n) + f_g
     allf = lambda a: jnp.all(jnp.isfinite(a))
-    finite = jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db),
-                        allf(f_dr), allf(f_g)])
-    return ElementTerms(f=f, K_tri=K_tri, D_tri=D_tri, K_bend=K_b, D_bend=D_b,
-                        e_stretch=e_st, e_shear=e_sh, e_bend=e_b, finite=finite)
+    finite = jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr),
+                        allf(f_g)])
+    return ElementTerms(f=f, tri=tf, bend=bf,
+                        e_stretch=lay.mask(TL, 0.5 * params.k_stretch * (C_u**2 + C_v**2)),
+                        e_shear=lay.mask(TL, 0.5 * params.k_shear * C_s**2),
+                        e_bend=lay.mask(BL, 0.5 * params.k_bend * bf.theta**2), finite=finite)
+
+
+def element_energies(mesh, params, x, area_scaling: str = "sqrt"):
+    """Per-element energies (J): ``(e_stretch (n_tri,), e_shear (n_tri,), e_bend (n_edge,))``."""
+    X = jnp.moveaxis(x[mesh.faces], (1, 2), (0, 1))
+    C_u, C_v, C_s = conditions(X, mesh.tri_duv_inv, mesh.tri_area, params.b_u, params.b_v,
+                               area_scaling)
+    theta = dihedral_angle(jnp.moveaxis(x[mesh.bend_quads], (1, 2), (0, 1)))
+    return (0.5 * params.k_stretch * (C_u**2 + C_v**2), 0.5 * params.k_shear * C_s**2,
+            0.5 * params.k_bend * theta**2)
 
 
 def energies(mesh, params, x, area_scaling: str = "sqrt"):
     """Total stretch, shear and bend energies (J) at positions ``x``: a dict of scalars."""
-    faces, quads = mesh.faces, mesh.bend_quads
-
-    def tri_e(x_e, duv_inv, area):
-        cs = stretch_condition(x_e, duv_inv, area, params.b_u, params.b_v, area_scaling)
-        ch = shear_condition(x_e, duv_inv, area, area_scaling)
-        return 0.5 * params.k_stretch * jnp.sum(cs**2), 0.5 * params.k_shear * jnp.sum(ch**2)
-
-    e_st, e_sh = jax.vmap(tri_e)(x[faces], mesh.tri_duv_inv, mesh.tri_area)
-    e_b = jax.vmap(lambda q: 0.5 * params.k_bend * bend_condition(q)[0] ** 2)(x[quads])
+    e_st, e_sh, e_b = element_energies(mesh, params, x, area_scaling)
     return {"stretch": jnp.sum(e_st), "shear": jnp.sum(e_sh), "bend": jnp.sum(e_b)}
+
+
+def bend_energy_per_triangle(mesh, e_bend):
+    """Distribute per-edge bend energies half to each of the edge's two triangles (J)."""
+    out = jnp.zeros(mesh.n_triangles, e_bend.dtype)
+    return out.at[mesh.bend_tris[:, 0]].add(0.5 * e_bend).at[mesh.bend_tris[:, 1]].add(0.5 * e_bend)

@@ -19,6 +19,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .colliders import Collider
+from .layout import ElementLayout, build_layout, gather_constant
 from .mesh import Mesh
 from .sparse import BlockStructure, build_structure
 from .stretch_shear import AREA_SCALINGS
@@ -35,10 +36,16 @@ class ClothModel(eqx.Module):
     gravity: ``(3,)`` m/s².
     contact_thickness: collision skin, m.
     area_scaling: ``"sqrt"`` (thesis) or ``"baraff_witkin"`` (static).
+    tri_layout, bend_layout: how element arrays are laid out (:mod:`clothjax.layout`).
+    tri_duv_inv, tri_area: the mesh's per-triangle constants in ``tri_layout``.
     """
 
     mesh: Mesh
     structure: BlockStructure
+    tri_layout: ElementLayout
+    bend_layout: ElementLayout
+    tri_duv_inv: Float[Array, "... 2 2"]
+    tri_area: Float[Array, "..."]
     filter_S: Float[Array, "n_vert 3 3"]
     colliders: tuple[Collider, ...]
     gravity: Float[Array, "3"]
@@ -117,8 +124,20 @@ def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
     for c in colliders:
         if not isinstance(c, Collider):
             raise ValueError(f"colliders must be clothjax.colliders.Collider objects, got {type(c)}")
-    structure = build_structure(np.asarray(mesh.faces), np.asarray(mesh.bend_quads), n)
-    return ClothModel(mesh=mesh, structure=structure, filter_S=jnp.asarray(S),
+    faces, quads = np.asarray(mesh.faces), np.asarray(mesh.bend_quads)
+    structure = build_structure(faces, quads, n)
+    banded = structure.offsets is not None
+    x_flat = np.concatenate([np.asarray(mesh.uv), np.zeros((n, 1))], axis=1)
+    tri_layout = build_layout(faces, n, x_flat, banded=banded)
+    bend_layout = build_layout(quads, n, x_flat, banded=banded)
+    if tri_layout.is_stencil != bend_layout.is_stencil:
+        tri_layout = build_layout(faces, n, x_flat, banded=False)
+        bend_layout = build_layout(quads, n, x_flat, banded=False)
+    return ClothModel(mesh=mesh, structure=structure, tri_layout=tri_layout,
+                      bend_layout=bend_layout,
+                      tri_duv_inv=jnp.asarray(gather_constant(tri_layout, np.asarray(mesh.tri_duv_inv))),
+                      tri_area=jnp.asarray(gather_constant(tri_layout, np.asarray(mesh.tri_area))),
+                      filter_S=jnp.asarray(S),
                       colliders=tuple(colliders), gravity=jnp.asarray(gravity),
                       contact_thickness=jnp.asarray(float(contact_thickness)),
                       area_scaling=area_scaling)
@@ -133,6 +152,7 @@ class State(eqx.Module):
     has_prev: whether x_prev/v_prev come from a real step.
     contact_impulse: ``(n_vert,)`` normal contact impulse of the last step, N·s
         (negative = adhesive, which releases the contact).
+    dv: ``(n_vert, 3)`` the last step's velocity change, m/s (MPCG's starting guess).
     """
 
     x: Float[Array, "n_vert 3"]
@@ -142,6 +162,7 @@ class State(eqx.Module):
     v_prev: Float[Array, "n_vert 3"]
     has_prev: Bool[Array, ""]
     contact_impulse: Float[Array, " n_vert"]
+    dv: Float[Array, "n_vert 3"]
 
 
 def initial_state(model_or_mesh, x=None, v=None, t: float = 0.0) -> State:
@@ -154,7 +175,8 @@ def initial_state(model_or_mesh, x=None, v=None, t: float = 0.0) -> State:
         if a.shape != (n, 3):
             raise ValueError(f"initial_state: {name} must have shape ({n}, 3), got {a.shape}")
     return State(x=x, v=v, t=jnp.asarray(t, dtype=x.dtype), x_prev=x, v_prev=v,
-                 has_prev=jnp.asarray(False), contact_impulse=jnp.zeros((n,), x.dtype))
+                 has_prev=jnp.asarray(False), contact_impulse=jnp.zeros((n,), x.dtype),
+                 dv=jnp.zeros((n, 3), x.dtype))
 
 
 class Control(eqx.Module):

@@ -2,34 +2,44 @@
 
 B&W solve A Δv = b while forcing Δv into the constrained subspace: each vertex has a
 filter S_i (I: free; I − nnᵀ: plane constraint; ddᵀ: line constraint; 0: fixed) and
-a prescribed change z_i in its constrained directions, (I − S_i) Δv_i = z_i.
+a prescribed change z in its constrained directions, (I − S_i) Δv_i = z_i.
 
-Ascher & Boxerman showed that B&W's original loop solves the right system only when
-z = 0, and that the correct formulation is the PCG on the projected system
+Ascher & Boxerman showed that B&W's loop is only right for z = 0, and that the
+correct method is PCG on the projected system
 
     Δv = z + y,     (S A S) y = S (b − A z),      y ∈ range(S),
 
-started from y = 0 with the filtered residual in the stopping test (their corrected
-δ_0 uses the filtered right-hand side S(b − Az), not b). We run exactly that PCG on
-the SPD operator Â = S A S + (I − S), which equals SAS on range(S) and the identity on
-its complement, so its solution automatically satisfies (I − S)y = 0. The
-preconditioner is block-diagonal, P⁻¹_i = (S_i A_ii S_i + I − S_i)⁻¹ (Ascher &
-Boxerman's improvement over B&W's diagonal of A).
+with the stopping test relative to the *filtered* right-hand side
+δ₀ = cᵀP⁻¹c, c = S(b − Az) (their corrected δ₀). We run exactly that PCG on the SPD
+operator Â = SAS + (I − S), which equals SAS on range(S) and the identity on its
+complement, so (I − S)y = 0 holds automatically. The preconditioner is
+block-diagonal, P⁻¹_i = (S_i A_ii S_i + I − S_i)⁻¹ (Ascher & Boxerman's improvement
+over B&W's diagonal of A). The iteration starts from a guess (the previous step's
+Δv, filtered); the stopping test stays relative to δ₀, as in B&W.
 
-The solve is wrapped in ``lax.custom_linear_solve(symmetric=True)``, so reverse and
-forward mode differentiate it implicitly (another solve with Â), never by unrolling
-CG. Before iterating, the right-hand side is normalised by its largest entry, so tiny
-tangents or cotangents (e.g. float32 cotangents of 1e-30) cannot underflow δ_0 to
-0/0 — the JAX issue where preconditioned ``jax.scipy.sparse.linalg.cg`` returns NaN.
+Differentiation is implicit: a ``jax.custom_jvp`` gives the tangent
+dΔv = dz + Â⁻¹ S (db − A dz − dA Δv) (S is piecewise constant), solved by a
+cold-started PCG inside ``lax.custom_linear_solve(symmetric=True)``, which JAX can
+transpose for reverse mode. CG iterations are never unrolled or differentiated.
+Right-hand sides are normalised by their largest entry first, so tiny tangents or
+cotangents cannot underflow δ₀ to 0/0 (the JAX issue where preconditioned
+``jax.scipy.sparse.linalg.cg`` returns NaN in float32).
+
+Vectors here are ``(3, n_vert)`` component rows; 3×3 fields are ``(3, 3, n_vert)``.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
+
+from . import vec3
+from .sparse import diagonal_blocks, matvec_cols, shifted
 
 
 class CGInfo(NamedTuple):
@@ -40,80 +50,136 @@ class CGInfo(NamedTuple):
     converged: jax.Array
 
 
-def _bdot(a, b):
-    return jnp.sum(a * b)
+def apply_blocks(M, y):
+    """Per-vertex 3×3 product: ``M (3, 3, n)`` times ``y (3, n)``."""
+    return M[:, 0] * y[0] + M[:, 1] * y[1] + M[:, 2] * y[2]
 
 
-def pcg(matvec, b, precond, *, tol: float, max_iter: int):
-    """Plain PCG for an SPD operator; returns ``(x, CGInfo)``.
+def to_rows(M):
+    """``(n, 3, 3)`` -> ``(3, 3, n)``."""
+    return jnp.moveaxis(M, 0, -1)
 
-    Stops when the preconditioned residual ``rᵀP⁻¹r`` falls below ``tol²`` times its
-    initial value (B&W's ε² δ_0 test), or after ``max_iter`` iterations.
+
+def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int):
+    """PCG for an SPD operator from ``y0``; returns ``(y, CGInfo)``.
+
+    Stops when rᵀP⁻¹r ≤ tol²·δ₀ with δ₀ = rhsᵀP⁻¹rhs (B&W's ε²δ₀ test, relative to the
+    right-hand side, not to the initial residual), or after ``max_iter`` iterations.
     """
-    scale = jnp.max(jnp.abs(b))
+    scale = jnp.max(jnp.abs(rhs))
     safe = jnp.where(scale > 0, scale, 1.0)
-    bs = b / safe
-    r0 = bs
-    c0 = precond(r0)
-    delta0 = _bdot(r0, c0)
-    x0 = jnp.zeros_like(b)
+    b = rhs / safe
+    delta0 = jnp.sum(b * precond(b))
+    y = y0 / safe
+    r = b - op(y)
+    c = precond(r)
+    delta = jnp.sum(r * c)
 
     def cond(st):
         _, _, _, delta, it = st
-        return (delta > tol**2 * delta0) & (it < max_iter) & (delta0 > 0)
+        return (delta > tol**2 * delta0) & (it < max_iter)
 
     def body(st):
-        x, r, c, delta, it = st
-        q = matvec(c)
-        cq = _bdot(c, q)
-        alpha = jnp.where(cq != 0, delta / jnp.where(cq != 0, cq, 1.0), 0.0)
-        x = x + alpha * c
+        y, r, c, delta, it = st
+        q = op(c)
+        cq = jnp.sum(c * q)
+        alpha = jnp.where(cq > 0, delta / jnp.where(cq > 0, cq, 1.0), 0.0)
+        y = y + alpha * c
         r = r - alpha * q
         s = precond(r)
-        delta_new = _bdot(r, s)
-        beta = jnp.where(delta != 0, delta_new / jnp.where(delta != 0, delta, 1.0), 0.0)
-        return x, r, s + beta * c, delta_new, it + 1
+        delta_new = jnp.sum(r * s)
+        beta = jnp.where(delta > 0, delta_new / jnp.where(delta > 0, delta, 1.0), 0.0)
+        return y, r, s + beta * c, delta_new, it + 1
 
-    x, r, _, delta, it = lax.while_loop(cond, body, (x0, r0, c0, delta0, jnp.array(0)))
+    y, r, _, delta, it = lax.while_loop(cond, body, (y, r, c, delta, jnp.zeros((), jnp.int32)))
     rel = jnp.where(delta0 > 0, jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0)), 0.0)
-    info = CGInfo(iterations=it, residual=rel, converged=(rel <= tol) | (delta0 == 0))
-    return x * safe, info
+    y = jnp.where(delta0 > 0, y, 0.0) * safe
+    return y, CGInfo(iterations=it, residual=rel, converged=rel <= tol)
 
 
-def filtered_solve(A_matvec, A_diag, b, S, z, *, tol: float = 1e-2, max_iter: int = 1500,
-                   method: str = "mpcg"):
+def _dense_solve(op, rhs):
+    shape = rhs.shape
+    M = jax.jacfwd(lambda y: op(y.reshape(shape)).reshape(-1))(jnp.zeros(rhs.size, rhs.dtype))
+    y = jnp.linalg.solve(M, rhs.reshape(-1)).reshape(shape)
+    return y, CGInfo(jnp.zeros((), jnp.int32), jnp.zeros((), rhs.dtype), jnp.ones((), bool))
+
+
+def filtered_blocks(cols, offsets, diag_k, blocks, S):
+    """Blocks of Â = S A S + (I − S): block (i, k) becomes S_i A_ik S_cols[k,i]."""
+    n = S.shape[-1]
+    S_col = shifted(cols, offsets, S)
+    eye = jnp.eye(3, dtype=S.dtype)[:, :, None]
+    out = jnp.stack([vec3.matmul(vec3.matmul(S, blocks[k]), S_col(k)) for k in range(cols.shape[0])])
+    return out.at[diag_k, :, :, jnp.arange(n)].add(jnp.moveaxis(eye - S, -1, 0))
+
+
+def _operators(pattern, blocks, S9, P9):
+    cols, offsets, diag_k = pattern
+    A = lambda y: matvec_cols(cols, offsets, blocks, y)
+    filt = lambda y: apply_blocks(S9, y)
+    B = filtered_blocks(cols, offsets, diag_k, blocks, S9)
+    op = lambda y: matvec_cols(cols, offsets, B, y)
+    precond = lambda r: apply_blocks(P9, r)
+    return A, filt, op, precond
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _solve(offsets, options, cols, diag_k, blocks, b, z, S9, P9, guess):
+    tol, max_iter, method = options
+    A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
+    rhs = filt(b - A(z))
+    if method == "dense":
+        y, info = _dense_solve(op, rhs)
+    else:
+        y, info = pcg(op, rhs, precond, filt(guess - z), tol=tol, max_iter=max_iter)
+    return z + y, info
+
+
+@_solve.defjvp
+def _solve_jvp(offsets, options, primals, tangents):
+    cols, diag_k, blocks, b, z, S9, P9, guess = primals
+    d_blocks, db, dz = tangents[2:5]
+    dv, info = _solve(offsets, options, cols, diag_k, blocks, b, z, S9, P9, guess)
+    tol, max_iter, method = options
+    A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
+    t_rhs = filt(db - A(dz) - matvec_cols(cols, offsets, d_blocks, dv))
+
+    def solve(o, r):
+        if method == "dense":
+            return _dense_solve(o, r)[0]
+        return pcg(o, r, precond, jnp.zeros_like(r), tol=tol, max_iter=max_iter)[0]
+
+    dy = lax.custom_linear_solve(op, t_rhs, solve, symmetric=True)
+    zero_info = CGInfo(np.zeros((), jax.dtypes.float0), jnp.zeros_like(info.residual),
+                       np.zeros((), jax.dtypes.float0))
+    return (dv, info), (dz + dy, zero_info)
+
+
+def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
+                   max_iter: int = 1500, method: str = "mpcg"):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
-        A_matvec: ``(n,3) -> (n,3)`` product with the SPD system matrix A.
-        A_diag: ``(n,3,3)`` diagonal blocks of A (for the preconditioner).
-        b: ``(n,3)`` right-hand side.
-        S: ``(n,3,3)`` constraint filters. z: ``(n,3)`` prescribed changes, with S z = 0.
+        structure, blocks: A in :mod:`clothjax.sparse` storage.
+        b: ``(n, 3)`` right-hand side.
+        S: ``(n, 3, 3)`` constraint filters. z: ``(n, 3)`` prescribed changes, S z = 0.
+        guess: ``(n, 3)`` starting guess for Δv (default 0).
         tol, max_iter: the MPCG tolerance (relative, B&W's ε) and iteration cap.
         method: ``"mpcg"`` or ``"dense"`` (direct solve; tiny meshes and tests only).
 
     Returns:
-        ``(Δv, CGInfo)``.
+        ``(Δv (n, 3), CGInfo)``.
     """
-    eye = jnp.eye(3)
-    filt = lambda y: jnp.einsum("nab,nb->na", S, y)
-    op = lambda y: filt(A_matvec(filt(y))) + y - filt(y)
-    rhs = filt(b - A_matvec(z))
-    P = jnp.linalg.inv(jnp.einsum("nab,nbc,ncd->nad", S, A_diag, S) + eye - S)
-    precond = lambda r: jnp.einsum("nab,nb->na", P, r)
-
-    if method == "dense":
-        def solve(mv, r):
-            n = r.shape[0]
-            M = jax.jacfwd(lambda y: mv(y.reshape(n, 3)).reshape(-1))(jnp.zeros(3 * n, r.dtype))
-            y = jnp.linalg.solve(M, r.reshape(-1)).reshape(n, 3)
-            z0 = jnp.zeros((), jnp.int32)
-            return y, CGInfo(z0, jnp.zeros((), r.dtype), jnp.ones((), bool))
-    elif method == "mpcg":
-        def solve(mv, r):
-            return pcg(mv, r, precond, tol=tol, max_iter=max_iter)
-    else:
+    if method not in ("mpcg", "dense"):
         raise ValueError(f"solver method must be 'mpcg' or 'dense', got {method!r}")
+    S = lax.stop_gradient(S)
+    n = b.shape[0]
+    eye = jnp.eye(3, dtype=b.dtype)
+    A_diag = diagonal_blocks(structure, blocks)
+    P = jnp.linalg.inv(jnp.einsum("nab,nbc,ncd->nad", S, A_diag, S) + eye - S)
+    guess = jnp.zeros_like(b) if guess is None else lax.stop_gradient(guess)
+    dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method), structure.cols,
+                      structure.diag_k, blocks, b.T, z.T,
+                      to_rows(S), lax.stop_gradient(to_rows(P)), guess.T)
+    return dv.T.reshape(n, 3), info
 
-    y, info = lax.custom_linear_solve(op, rhs, solve, symmetric=True, has_aux=True)
-    return z + y, info

@@ -1,16 +1,19 @@
 """Block-sparse 3×3 matrices over mesh vertices (never a dense global matrix).
 
 The implicit system couples vertex i with every vertex sharing a triangle or a bend
-quad with it. We store it row by row in a padded block-ELL layout: row i keeps
-``K = max row length`` blocks ``A[i, k]`` (3×3) against columns ``cols[i, k]``; unused
-slots hold zero blocks. Element matrices (9×9 per triangle, 12×12 per bend quad) are
-added into their slots with one segment sum. The index maps are computed once, in
-numpy, when the model is built.
+quad with it. Row i keeps ``K`` blocks ``A[i, k]`` (3×3) against columns
+``cols[k, i]``; unused slots hold zero blocks. Storage is element-wise ("structure of
+arrays"): ``blocks[k, a, b, i]`` is entry (a, b) of block k of row i, so the
+product is a sum of long element-wise multiply-adds, which XLA runs fast on CPU.
 
-When every row's column offsets ``cols[i, k] − i`` are the same for all rows (a
-regular grid), the matrix is also usable in a banded ("DIA") form: the product is a
-sum of K shifted, contiguous slices, with no gather. :func:`matvec` picks that path
-automatically.
+When every row's column offsets ``cols[k, i] − i`` are the same for all rows (a
+regular grid), the pattern is *banded*: each slot is a contiguous shifted slice of x
+and the product needs no gather. Otherwise a padded ELL layout gathers per slot.
+
+Assembly adds element matrices into their slots: with stencil element layouts
+(:mod:`clothjax.layout`) on a banded pattern, block (i, j) of group g lands in the
+slot of offset δ_j − δ_i, shifted by δ_i rows — shifted slice additions only; in
+general, one scatter-add per step, with index maps computed once in numpy.
 """
 
 from __future__ import annotations
@@ -20,126 +23,162 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import layout as lay
+
 
 class BlockStructure(eqx.Module):
     """Sparsity pattern and element-to-slot maps of the implicit system.
 
-    cols: ``(n_vert, K)`` column vertex of each slot (padding repeats the row).
-    diag_slot: ``(n_vert,)`` flat slot index of each diagonal block.
-    tri_slots: ``(n_tri, 3, 3)`` flat slot (row·K + k) of block (i, j) of each triangle.
-    bend_slots: ``(n_edge, 4, 4)`` the same for bend quads.
+    cols: ``(K, n_vert)`` column vertex of each slot (padding repeats the row).
+    diag_k: ``(n_vert,)`` slot of the diagonal block of each row.
+    scatter_index: flat slot (row·K + k) of every element block, in the order
+        triangles (i, j) blocks, then bend quads (i, j), then the diagonal.
     offsets: the K column offsets when the pattern is banded, else ``None`` (static).
     """
 
-    cols: Int[Array, "n_vert K"]
-    diag_slot: Int[Array, " n_vert"]
-    tri_slots: Int[Array, "n_tri 3 3"]
-    bend_slots: Int[Array, "n_edge 4 4"]
+    cols: Int[Array, "K n_vert"]
+    diag_k: Int[Array, " n_vert"]
+    scatter_index: Int[Array, " n_contrib"]
     offsets: tuple[int, ...] | None = eqx.field(static=True)
 
     @property
     def width(self) -> int:
-        return self.cols.shape[1]
+        return self.cols.shape[0]
 
 
 def build_structure(faces: np.ndarray, bend_quads: np.ndarray, n_vert: int) -> BlockStructure:
-    """Block-ELL pattern of all vertex pairs coupled by a triangle or a bend quad."""
-    faces = np.asarray(faces)
-    quads = np.asarray(bend_quads).reshape(-1, 4)
-    pairs = [np.stack(np.broadcast_arrays(faces[:, :, None], faces[:, None, :]), -1).reshape(-1, 2)]
-    if len(quads):
-        pairs.append(np.stack(np.broadcast_arrays(quads[:, :, None], quads[:, None, :]), -1)
-                     .reshape(-1, 2))
-    diag = np.stack([np.arange(n_vert)] * 2, axis=1)
-    pairs = np.unique(np.concatenate(pairs + [diag]), axis=0)  # sorted by (row, col)
+    """Block pattern of all vertex pairs coupled by a triangle or a bend quad."""
+    faces = np.asarray(faces, dtype=np.int64)
+    quads = np.asarray(bend_quads, dtype=np.int64).reshape(-1, 4)
 
-    rows, cnt = np.unique(pairs[:, 0], return_counts=True)
-    offs = pairs[:, 1] - pairs[:, 0]
+    def element_pairs(el):
+        m = el.shape[1]
+        return [(el[:, i], el[:, j]) for i in range(m) for j in range(m)]
+
+    pair_list = element_pairs(faces) + (element_pairs(quads) if len(quads) else [])
+    diag = np.arange(n_vert)
+    rows = np.concatenate([r for r, _ in pair_list] + [diag])
+    cols_all = np.concatenate([c for _, c in pair_list] + [diag])
+    uniq, inverse = np.unique(rows * n_vert + cols_all, return_inverse=True)
+    urow, ucol = uniq // n_vert, uniq % n_vert
+    offs = ucol - urow
     uniq_offs = np.unique(offs)
-    start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-    if len(uniq_offs) <= 32 and len(uniq_offs) * n_vert <= 4 * len(pairs):
-        # Banded: slot k of every row is the fixed offset uniq_offs[k].
+    counts = np.bincount(urow, minlength=n_vert)
+    if len(uniq_offs) <= 32 and len(uniq_offs) * n_vert <= 4 * len(uniq):
         K = len(uniq_offs)
-        slot_of_off = {int(o): k for k, o in enumerate(uniq_offs)}
-        cols = np.arange(n_vert)[:, None] + uniq_offs[None, :]
-        cols = np.where((cols >= 0) & (cols < n_vert), cols, np.arange(n_vert)[:, None])
-        slot = pairs[:, 0] * K + np.array([slot_of_off[int(o)] for o in offs])
+        k_of = np.searchsorted(uniq_offs, offs)
+        cols = diag[None, :] + uniq_offs[:, None]
+        cols = np.where((cols >= 0) & (cols < n_vert), cols, diag[None, :])
         offsets = tuple(int(o) for o in uniq_offs)
     else:
-        K = int(cnt.max())
-        within = np.arange(len(pairs)) - np.repeat(start, cnt)
-        cols = np.repeat(np.arange(n_vert)[:, None], K, axis=1)
-        cols[pairs[:, 0], within] = pairs[:, 1]
-        slot = pairs[:, 0] * K + within
+        K = int(counts.max())
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        k_of = np.arange(len(uniq)) - start[urow]
+        cols = np.repeat(diag[None, :], K, axis=0)
+        cols[k_of, urow] = ucol
         offsets = None
-    lookup = {(int(a), int(b)): int(s) for (a, b), s in zip(pairs, slot)}
-
-    def slots_of(elems):
-        m = elems.shape[1]
-        out = np.empty((len(elems), m, m), dtype=np.int32)
-        for i in range(m):
-            for j in range(m):
-                out[:, i, j] = [lookup[(int(a), int(b))] for a, b in zip(elems[:, i], elems[:, j])]
-        return out
-
-    return BlockStructure(
-        cols=jnp.asarray(cols, dtype=jnp.int32),
-        diag_slot=jnp.asarray(np.arange(n_vert) * K + np.array(
-            [lookup[(i, i)] - i * K for i in range(n_vert)]), dtype=jnp.int32),
-        tri_slots=jnp.asarray(slots_of(faces)),
-        bend_slots=jnp.asarray(slots_of(quads) if len(quads) else np.zeros((0, 4, 4), np.int32)),
-        offsets=offsets,
-    )
+    slot = urow * K + k_of
+    diag_k = k_of[np.searchsorted(uniq, diag * n_vert + diag)]
+    return BlockStructure(cols=jnp.asarray(cols, dtype=jnp.int32),
+                          diag_k=jnp.asarray(diag_k, dtype=jnp.int32),
+                          scatter_index=jnp.asarray(slot[inverse.reshape(-1)], dtype=jnp.int32),
+                          offsets=offsets)
 
 
-def _element_blocks(E: Float[Array, "n m3 m3"], m: int) -> Float[Array, "nmm 3 3"]:
-    """(n, 3m, 3m) element matrices -> (n·m·m, 3, 3) vertex blocks in (i, j) order."""
-    n = E.shape[0]
-    return E.reshape(n, m, 3, m, 3).transpose(0, 1, 3, 2, 4).reshape(n * m * m, 3, 3)
+def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, bend_layout
+             ) -> Float[Array, "K 3 3 n_vert"]:
+    """Sum diagonal blocks and element matrices into element-wise block storage.
+
+    Args:
+        diag: ``(3, 3, n_vert)`` per-vertex diagonal blocks.
+        tri_mat, bend_mat: ``(m, 3, m, 3, *batch)`` element matrices, laid out as
+            ``tri_layout`` / ``bend_layout`` say.
+    """
+    if structure.offsets is not None and tri_layout.is_stencil and bend_layout.is_stencil:
+        return _assemble_stencil(structure, diag, ((tri_mat, tri_layout), (bend_mat, bend_layout)))
+    n, K = diag.shape[-1], structure.width
+    parts = []
+    for M, L in ((tri_mat, tri_layout), (bend_mat, bend_layout)):
+        M = lay.to_elements(L, M)  # (m, 3, m, 3, E)
+        for i in range(L.m):
+            for j in range(L.m):
+                parts.append(M[i, :, j, :].reshape(9, -1).T)
+    parts.append(diag.reshape(9, n).T)
+    vals = jnp.concatenate(parts)
+    flat = jnp.zeros((n * K, 9), vals.dtype).at[structure.scatter_index].add(vals)
+    return flat.reshape(n, K, 3, 3).transpose(1, 2, 3, 0)
 
 
-def assemble(structure: BlockStructure, diag: Float[Array, "n_vert 3 3"],
-             tri_mats: Float[Array, "n_tri 9 9"],
-             bend_mats: Float[Array, "n_edge 12 12"]) -> Float[Array, "n_vert K 3 3"]:
-    """Sum per-vertex diagonal blocks and element matrices into block-ELL storage."""
-    n, K = structure.cols.shape
-    vals = jnp.concatenate([_element_blocks(tri_mats, 3), _element_blocks(bend_mats, 4), diag])
-    idx = jnp.concatenate([structure.tri_slots.reshape(-1), structure.bend_slots.reshape(-1),
-                           structure.diag_slot])
-    return jnp.zeros((n * K, 3, 3), vals.dtype).at[idx].add(vals).reshape(n, K, 3, 3)
+def _assemble_stencil(structure, diag, families):
+    n = diag.shape[-1]
+    offsets = structure.offsets
+    k_of = {o: k for k, o in enumerate(offsets)}
+    lo = max(max(0, -min(min(d) for d in L.deltas)) for _, L in families)
+    hi = max(max(0, max(max(d) for d in L.deltas)) for _, L in families)
+    acc = [jnp.zeros((3, 3, n + lo + hi), diag.dtype) for _ in offsets]
+    for M, L in families:
+        for g, d in enumerate(L.deltas):
+            Mg = jnp.where(L.valid[g], M[..., g, :], 0.0)
+            for i in range(L.m):
+                for j in range(L.m):
+                    k = k_of[d[j] - d[i]]
+                    acc[k] = acc[k].at[:, :, lo + d[i]: lo + d[i] + n].add(Mg[i, :, j, :])
+    blocks = jnp.stack([a[:, :, lo: lo + n] for a in acc])
+    return blocks.at[k_of[0]].add(diag)
 
 
-def matvec(structure: BlockStructure, blocks: Float[Array, "n_vert K 3 3"],
-           x: Float[Array, "n_vert 3"]) -> Float[Array, "n_vert 3"]:
-    """y_i = Σ_k A[i, k] x[cols[i, k]]."""
-    if structure.offsets is None:
-        return jnp.einsum("nkab,nkb->na", blocks, x[structure.cols])
-    n = x.shape[0]
-    lo, hi = -min(structure.offsets + (0,)), max(structure.offsets + (0,))
-    xp = jnp.pad(x, ((lo, hi), (0, 0)))
+def matvec(structure: BlockStructure, blocks: Float[Array, "K 3 3 n_vert"],
+           x: Float[Array, "3 n_vert"]) -> Float[Array, "3 n_vert"]:
+    """y_i = Σ_k A[i, k] x[cols[k, i]], with x and y as ``(3, n_vert)`` component rows."""
+    return matvec_cols(structure.cols, structure.offsets, blocks, x)
+
+
+def shifted(cols, offsets, x):
+    """``k -> x[..., cols[k]]``: the column values of slot k (contiguous when banded)."""
+    n = x.shape[-1]
+    if offsets is None:
+        return lambda k: x[..., cols[k]]
+    lo, hi = -min(offsets + (0,)), max(offsets + (0,))
+    pad = [(0, 0)] * (x.ndim - 1) + [(lo, hi)]
+    xp = jnp.pad(x, pad)
+    # Out-of-range neighbours have zero blocks, so padding values never matter.
+    return lambda k: xp[..., lo + offsets[k]: lo + offsets[k] + n]
+
+
+def matvec_cols(cols, offsets, blocks, x):
+    """:func:`matvec` from the raw pattern: ``cols (K, n)`` and the banded ``offsets``."""
+    col = shifted(cols, offsets, x)
     y = jnp.zeros_like(x)
-    for k, o in enumerate(structure.offsets):
-        # Out-of-range neighbours have zero blocks, so the padding values never matter.
-        y = y + jnp.einsum("nab,nb->na", blocks[:, k], xp[lo + o: lo + o + n])
+    for k in range(cols.shape[0]):
+        xk = col(k)
+        y = y + blocks[k, :, 0] * xk[0] + blocks[k, :, 1] * xk[1] + blocks[k, :, 2] * xk[2]
     return y
 
 
-def element_matvec(faces, quads, tri_mats, bend_mats, x) -> Float[Array, "n_vert 3"]:
-    """Σ_e scatter(E_e · x_e): an element-level product, without assembly."""
-    n = x.shape[0]
-    yt = jnp.einsum("tpq,tq->tp", tri_mats, x[faces].reshape(-1, 9))
-    yb = jnp.einsum("tpq,tq->tp", bend_mats, x[quads].reshape(-1, 12))
-    y = jnp.zeros_like(x).at[faces.reshape(-1)].add(yt.reshape(-1, 3))
-    return y.at[quads.reshape(-1)].add(yb.reshape(-1, 3))
+def diagonal_blocks(structure: BlockStructure, blocks) -> Float[Array, "n_vert 3 3"]:
+    """The diagonal 3×3 block of every row, as ``(n_vert, 3, 3)``."""
+    n = blocks.shape[-1]
+    return jnp.moveaxis(blocks, -1, 1)[structure.diag_k, jnp.arange(n)]
+
+
+def element_matvec(families, u) -> Float[Array, "n_vert 3"]:
+    """Σ_e scatter(M_e · u_e) over ``families`` of ``(element matrix, layout)``."""
+    n = u.shape[0]
+    out = jnp.zeros_like(u)
+    for M, L in families:
+        ue = lay.gather(L, u)
+        y = sum(M[:, :, j, b] * ue[j, b] for j in range(L.m) for b in range(3))
+        out = out + lay.scatter(L, lay.mask(L, y), n)
+    return out
 
 
 def to_dense(structure: BlockStructure, blocks) -> np.ndarray:
     """The ``(3n, 3n)`` dense matrix (for tests and tiny meshes only)."""
     blocks = np.asarray(blocks)
     cols = np.asarray(structure.cols)
-    n, K = cols.shape
+    K, n = cols.shape
     A = np.zeros((3 * n, 3 * n))
     for i in range(n):
         for k in range(K):
-            A[3 * i:3 * i + 3, 3 * cols[i, k]:3 * cols[i, k] + 3] += blocks[i, k]
+            A[3 * i:3 * i + 3, 3 * cols[k, i]:3 * cols[k, i] + 3] += blocks[k, :, :, i]
     return A

@@ -5,15 +5,15 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .colliders import nearest_contact
-from .forces import element_terms, vertex_masses
+from .forces import bend_blocks, element_terms, triangle_blocks, vertex_masses
 from .integrators import INTEGRATORS, coefficients
 from .model import ClothModel, Control, State
 from .mpcg import filtered_solve
+from . import layout as lay
 from .sparse import assemble, element_matvec, matvec
 from .stretch_shear import stretch_magnitudes
 
@@ -108,24 +108,23 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     mesh, st = model.mesh, model.structure
     x, v = state.x, state.v
     h = jnp.asarray(dt, x.dtype)
-    terms = element_terms(mesh, params, x, v, model.gravity.astype(x.dtype), model.area_scaling)
+    terms = element_terms(model, params, x, v)
     m = vertex_masses(mesh, params).astype(x.dtype)
     lin = coefficients(cfg.integrator, state, h)
 
     # A = M − α h D − β h² K  (B&W eq. 16 and its BDF2/midpoint variants).
     a, b = lin.alpha * h, lin.beta * h * h
-    tri_mats = -(a * terms.D_tri + b * terms.K_tri)
-    bend_mats = -(a * terms.D_bend + b * terms.K_bend)
-    eye = jnp.eye(3, dtype=x.dtype)
-    blocks = assemble(st, m[:, None, None] * eye, tri_mats, bend_mats)
-    A_mv = lambda y: matvec(st, blocks, y)
-    A_diag = blocks.reshape(-1, 3, 3)[st.diag_slot]
-    Ku = element_matvec(mesh.faces, mesh.bend_quads, terms.K_tri, terms.K_bend, lin.u)
+    TL, BL = model.tri_layout, model.bend_layout
+    blocks = assemble(st, jnp.eye(3, dtype=x.dtype)[:, :, None] * m, triangle_blocks(terms.tri, params, b, a),
+                      bend_blocks(terms.bend, params, b, a), TL, BL)
+    A_mv = lambda y: matvec(st, blocks, y.T).T
+    Ku = -element_matvec(((triangle_blocks(terms.tri, params, 1.0, 0.0), TL),
+                          (bend_blocks(terms.bend, params, 1.0, 0.0), BL)), lin.u)
     rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
-    dv, info = filtered_solve(A_mv, A_diag, rhs, S, z, tol=cfg.cg_tol, max_iter=cfg.cg_max_iter,
-                              method=cfg.method)
+    dv, info = filtered_solve(st, blocks, rhs, S, z, state.dv, tol=cfg.cg_tol,
+                              max_iter=cfg.cg_max_iter, method=cfg.method)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:
@@ -139,9 +138,8 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
         impulse = J_n
     x_new = lin.x_base + lin.c * v_new
 
-    faces = mesh.faces
-    sm = lambda y: jax.vmap(stretch_magnitudes)(y[faces], mesh.tri_duv_inv)
-    dstretch = jnp.max(jnp.abs(sm(x_new) - sm(x))) if faces.shape[0] else jnp.zeros((), x.dtype)
+    sm = lambda y: stretch_magnitudes(lay.gather(TL, y), model.tri_duv_inv)
+    dstretch = jnp.max(jnp.abs(sm(x_new) - sm(x)))
     solve_ok = jnp.all(jnp.isfinite(dv))
     stats = StepStats(
         t=state.t,
@@ -155,5 +153,5 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
         finite_terms=jnp.concatenate([terms.finite, solve_ok[None]]),
     )
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
-                      has_prev=jnp.asarray(True), contact_impulse=impulse)
+                      has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv)
     return new_state, stats

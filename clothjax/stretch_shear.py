@@ -1,10 +1,12 @@
-"""Stretch and shear condition functions of one triangle (thesis §3.1, B&W 1998 §4.2–4.3).
+"""Stretch and shear condition functions of triangles (thesis §3.1, B&W 1998 §4.2–4.3).
 
 With the world positions x_0, x_1, x_2 and rest (u,v) edge vectors, B&W eq. (9) gives
 
     [Δx_1  Δx_2] = [w_u  w_v] [[Δu_1, Δu_2], [Δv_1, Δv_2]]
 
-so ``[w_u w_v] = [Δx_1 Δx_2] · D⁻¹`` with D the (u,v) edge matrix (``Mesh.tri_duv_inv``).
+so ``[w_u w_v] = [Δx_1 Δx_2] · D⁻¹`` with D the (u,v) edge matrix (``Mesh.tri_duv_inv``),
+i.e. w_u = Σ_i cu_i x_i and w_v = Σ_i cv_i x_i with the per-vertex weights of
+:func:`uv_weights`.
 
 Thesis §3.1 replaces B&W's area factor ``a`` by ``√a`` so that E = k/2·CᵀC is
 proportional to area and the parameters do not depend on the tessellation:
@@ -13,17 +15,20 @@ proportional to area and the parameters do not depend on the tessellation:
     C_shear   = √a · w_uᵀ w_v
 
 ``area_scaling="baraff_witkin"`` keeps the original factor ``a`` for comparison.
+
+Positions are ``(3 vertices, 3, *batch)`` arrays; everything is element-wise.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+
+from . import vec3
 
 AREA_SCALINGS = ("sqrt", "baraff_witkin")
 
 
-def area_factor(area: Float[Array, "..."], area_scaling: str) -> Float[Array, "..."]:
+def area_factor(area, area_scaling: str):
     """The factor multiplying the stretch/shear conditions: √a (thesis) or a (B&W)."""
     if area_scaling == "sqrt":
         return jnp.sqrt(area)
@@ -32,27 +37,27 @@ def area_factor(area: Float[Array, "..."], area_scaling: str) -> Float[Array, ".
     raise ValueError(f"area_scaling must be one of {AREA_SCALINGS}, got {area_scaling!r}")
 
 
-def deformation(x_tri: Float[Array, "3 3"], duv_inv: Float[Array, "2 2"]):
-    """``(w_u, w_v)``, each ``(3,)``: the columns of [Δx_1 Δx_2]·D⁻¹ (dimensionless)."""
-    dx = jnp.stack([x_tri[1] - x_tri[0], x_tri[2] - x_tri[0]], axis=-1)  # (3, 2)
-    w = dx @ duv_inv
-    return w[:, 0], w[:, 1]
+def uv_weights(duv_inv):
+    """``(cu, cv)``, each ``(3, *batch)``: w_u = Σ cu_i x_i, w_v = Σ cv_i x_i."""
+    i00, i01, i10, i11 = (duv_inv[..., 0, 0], duv_inv[..., 0, 1], duv_inv[..., 1, 0],
+                          duv_inv[..., 1, 1])
+    return jnp.stack([-(i00 + i10), i00, i10]), jnp.stack([-(i01 + i11), i01, i11])
 
 
-def stretch_condition(x_tri, duv_inv, area, b_u, b_v, area_scaling: str = "sqrt"):
-    """``(2,)`` stretch condition C = s(a)·(‖w_u‖ − b_u, ‖w_v‖ − b_v), units m (√a) or m²."""
-    w_u, w_v = deformation(x_tri, duv_inv)
+def deformation(X, duv_inv):
+    """``(w_u, w_v)``, each ``(3, *batch)``, from positions ``X (3, 3, *batch)``."""
+    cu, cv = uv_weights(duv_inv)
+    return (cu[0] * X[0] + cu[1] * X[1] + cu[2] * X[2], cv[0] * X[0] + cv[1] * X[1] + cv[2] * X[2])
+
+
+def conditions(X, duv_inv, area, b_u, b_v, area_scaling: str = "sqrt"):
+    """``(C_u, C_v, C_shear)``: the two stretch conditions and the shear condition."""
+    w_u, w_v = deformation(X, duv_inv)
     s = area_factor(area, area_scaling)
-    return s * jnp.stack([jnp.linalg.norm(w_u) - b_u, jnp.linalg.norm(w_v) - b_v])
+    return (s * (vec3.norm(w_u) - b_u), s * (vec3.norm(w_v) - b_v), s * vec3.dot(w_u, w_v))
 
 
-def shear_condition(x_tri, duv_inv, area, area_scaling: str = "sqrt"):
-    """``(1,)`` shear condition C = s(a)·w_uᵀw_v."""
-    w_u, w_v = deformation(x_tri, duv_inv)
-    return area_factor(area, area_scaling) * jnp.dot(w_u, w_v)[None]
-
-
-def stretch_magnitudes(x_tri, duv_inv):
-    """``(2,)`` ‖w_u‖, ‖w_v‖: the stretch along u and v (1 = rest length)."""
-    w_u, w_v = deformation(x_tri, duv_inv)
-    return jnp.stack([jnp.linalg.norm(w_u), jnp.linalg.norm(w_v)])
+def stretch_magnitudes(X, duv_inv):
+    """``(2, *batch)`` ‖w_u‖, ‖w_v‖: the stretch along u and v (1 = rest length)."""
+    w_u, w_v = deformation(X, duv_inv)
+    return jnp.stack([vec3.norm(w_u), vec3.norm(w_v)])

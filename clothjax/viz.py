@@ -79,26 +79,29 @@ def _vec(d: Mapping, key: str, i: int, size: int = 3) -> np.ndarray:
         raise ValueError(f"colliders[{i}] ({d.get('kind')!r}): missing key {key!r}")
     v = np.asarray(d[key], dtype=np.float64).reshape(-1)
     if v.shape != (size,) or not np.isfinite(v).all():
-        raise ValueError(f"colliders[{i}]: {key!r} must be {size} finite numbers, got {d[key]!r}")
+        raise ValueError(f"colliders[{i}]: {key!r} must be {size} finite number(s), got {d[key]!r}")
     return v
 
 
 def _radius(d: Mapping, i: int) -> float:
-    r = float(np.asarray(_vec(d, "radius", i, size=1))[0])
+    r = float(_vec(d, "radius", i, size=1)[0])
     if r <= 0:
         raise ValueError(f"colliders[{i}]: 'radius' must be positive (metres), got {r}")
     return r
 
 
 def _collider_polys(colliders: Sequence[Mapping], lo: np.ndarray, hi: np.ndarray) -> tuple[list, list]:
-    """Polygons (list of (k, 3) arrays) for the colliders, and points bounding them.
+    """Polygon groups ((P, k, 3) arrays, k corners each) for the colliders, and points bounding them.
+
+    Each group has one polygon size because matplotlib pads ragged polygon lists
+    with uninitialised values that corrupt projection and autoscaling.
 
     sphere: {"kind": "sphere", "center": (3,), "radius": r}, a 24x12 lat-long mesh.
     table: {"kind": "table", "center": (3,) top centre, "radius": r}, a horizontal
     disc (z-up) with a skirt of depth r/2 below it.
     plane: {"kind": "plane", "point": (3,), "normal": (3,)}, a square of the plane,
-    centred on the cloth's projection, as wide as the cloth's bounding box (planes are
-    unbounded so they do not enter the axis limits).
+    centred on the point of the plane nearest the cloth's bounding-box centre (that
+    point enters the axis limits) and as wide as the cloth's bounding box.
     """
     polys, bounds = [], []
     for i, d in enumerate(colliders):
@@ -113,18 +116,15 @@ def _collider_polys(colliders: Sequence[Mapping], lo: np.ndarray, hi: np.ndarray
                 [np.outer(np.sin(ph), np.cos(th)), np.outer(np.sin(ph), np.sin(th)), np.outer(np.cos(ph), np.ones_like(th))],
                 axis=-1,
             )
-            for a in range(len(ph) - 1):
-                for b in range(len(th) - 1):
-                    polys.append(np.array([p[a, b], p[a, b + 1], p[a + 1, b + 1], p[a + 1, b]]))
+            polys.append(np.stack([p[:-1, :-1], p[:-1, 1:], p[1:, 1:], p[1:, :-1]], axis=2).reshape(-1, 4, 3))
             bounds += [c - r, c + r]
         elif kind == "table":
             c, r = _vec(d, "center", i), _radius(d, i)
             th = np.linspace(0, 2 * np.pi, 49)
             rim = c + r * np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], axis=1)
-            polys.append(rim[:-1])
+            polys.append(rim[None, :-1])
             low = rim - np.array([0.0, 0.0, 0.5 * r])
-            for b in range(len(th) - 1):
-                polys.append(np.array([rim[b], rim[b + 1], low[b + 1], low[b]]))
+            polys.append(np.stack([rim[:-1], rim[1:], low[1:], low[:-1]], axis=1))
             bounds += [c - np.array([r, r, 0.5 * r]), c + np.array([r, r, 0.0])]
         elif kind == "plane":
             p0, nrm = _vec(d, "point", i), _vec(d, "normal", i)
@@ -137,7 +137,8 @@ def _collider_polys(colliders: Sequence[Mapping], lo: np.ndarray, hi: np.ndarray
             mid = 0.5 * (lo + hi)
             mid = mid - ((mid - p0) @ nrm) * nrm
             h = 0.5 * max(float(np.max(hi - lo)), 1e-6)
-            polys.append(np.array([mid + h * (s * t1 + t * t2) for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))]))
+            polys.append(np.array([[mid + h * (s * t1 + t * t2) for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))]]))
+            bounds.append(mid)
         else:
             raise ValueError(f"colliders[{i}]: unknown kind {kind!r}; expected 'sphere', 'table' or 'plane'")
     return polys, bounds
@@ -147,14 +148,19 @@ def _draw_cloth(
     ax, x: np.ndarray, f: np.ndarray, colors: np.ndarray, colliders: Sequence[Mapping], view: tuple[float, float]
 ) -> None:
     lo, hi = x.min(axis=0), x.max(axis=0)
-    polys, bounds = _collider_polys(colliders, lo, hi)
-    if polys:
+    groups, bounds = _collider_polys(colliders, lo, hi)
+    for polys in groups:
         # Colliders go behind the cloth (computed_zorder=False below): matplotlib sorts
         # whole collections, not individual polygons, so interleaving them is not possible.
-        ax.add_collection3d(Poly3DCollection(polys, facecolors=_COLLIDER_RGBA, edgecolors=(0.4, 0.4, 0.4, 0.15),
-                                             linewidths=0.3, zorder=1))
+        # autolim=False everywhere: the limits are set explicitly below.
+        ax.add_collection3d(
+            Poly3DCollection(polys, facecolors=_COLLIDER_RGBA, edgecolors=(0.4, 0.4, 0.4, 0.15), linewidths=0.3, zorder=1),
+            autolim=False,
+        )
     shaded = np.clip(colors * _lambert(x, f, LIGHT_DIR)[:, None], 0.0, 1.0)
-    ax.add_collection3d(Poly3DCollection(x[f], facecolors=shaded, edgecolors=shaded, linewidths=0.2, zorder=2))
+    ax.add_collection3d(
+        Poly3DCollection(x[f], facecolors=shaded, edgecolors=shaded, linewidths=0.2, zorder=2), autolim=False
+    )
     # Equal aspect: a cube around everything drawn (metres on every axis).
     pts = np.vstack([lo, hi, *bounds])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
