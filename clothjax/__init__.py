@@ -5,6 +5,7 @@ Implements Baraff & Witkin (1998) with the corrections of Pritchard (2003) §3.1
 Ascher & Boxerman's MPCG. Self-collision is not handled.
 """
 
+from .adaptive import AdaptiveResult, simulate_adaptive
 from .colliders import Collider, Plane, RoundTable, Sphere
 from .forces import FORCE_TERMS, element_terms, energies, vertex_masses
 from .integrators import INTEGRATORS, ORDER
@@ -16,6 +17,7 @@ from .simulate import Rollout, simulate
 from .step import SolverConfig, StepStats, step
 
 __all__ = [
+    "AdaptiveResult", "simulate_adaptive",
     "Collider", "Plane", "RoundTable", "Sphere", "FORCE_TERMS", "element_terms", "energies",
     "vertex_masses", "INTEGRATORS", "ORDER", "Mesh", "grid_mesh", "load_obj_mesh",
     "mesh_from_arrays", "refine_1to4", "ClothModel", "Control", "State", "initial_state",

@@ -1,0 +1,160 @@
+"""Benchmark: the reference scene ``hanging66`` (issue 2) and gradient/vmap costs.
+
+    python -m benchmarks.hanging66 [--repeats 3] [--steps 200] [--json out.json]
+
+Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
+z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
+Table 3.1 parameters with density 0.1 kg/m²; backward Euler, h = 5 ms, MPCG
+tolerance 1e-2 (max 1,500); 200 steps from rest; float64 on the CPU.
+
+Each part runs in a fresh subprocess so its compile time and peak memory (max RSS)
+are its own. Parts:
+  forward  — first-call (compile + run) time, median ms/step, CG iterations/step
+  grad     — reverse-mode gradient of a 100-step rollout loss w.r.t. all parameters
+  jacfwd   — forward-mode Jacobian of the same loss w.r.t. all parameters
+  vmap     — 32 vmapped 16×16 rollouts against a Python loop over them
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def _scene(n=66):
+    import clothjax as cj
+
+    mesh = cj.grid_mesh(n, n, 1.0, 1.0)
+    model = cj.make_model(mesh, pins=[n * (n + 1), (n + 1) * (n + 1) - 1])
+    return cj, mesh, model
+
+
+def _timed(f, repeats):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = f()
+        import jax
+
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t)
+    return out, times
+
+
+def part_forward(steps, repeats):
+    import jax
+
+    cj, mesh, model = _scene()
+    params, s0 = cj.ClothParams(), cj.initial_state(model)
+    run = lambda: cj.simulate(model, params, s0, dt=5e-3, n_frames=steps, substeps=1)
+    t = time.perf_counter()
+    out = run()
+    jax.block_until_ready(out.x)
+    first = time.perf_counter() - t
+    out, times = _timed(run, repeats)
+    it = np.asarray(out.stats.cg_iterations)
+    return {"first_call_s": first, "run_s": times, "ms_per_step_median": 1e3 * float(np.median(times)) / steps,
+            "cg_iterations_per_step_mean": float(it.mean()), "cg_iterations_per_step_max": int(it.max()),
+            "all_converged": bool(np.all(np.asarray(out.stats.cg_converged))),
+            "stable": bool(int(out.result) == 0), "steps": steps}
+
+
+def _loss_fn(cj, model, steps):
+    import jax.numpy as jnp
+
+    s0 = cj.initial_state(model)
+
+    def loss(params):
+        out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10, checkpoint_every=2)
+        return jnp.mean(out.x[:, :, 2] ** 2)
+
+    return loss
+
+
+def part_grad(steps, repeats, mode):
+    import jax
+
+    cj, mesh, model = _scene()
+    loss = _loss_fn(cj, model, steps)
+    params = cj.ClothParams()
+    fwd = jax.jit(loss)
+    der = jax.jit(jax.grad(loss) if mode == "grad" else jax.jacfwd(loss))
+    fwd(params).block_until_ready()
+    jax.block_until_ready(der(params))
+    _, tf = _timed(lambda: fwd(params), repeats)
+    g, tg = _timed(lambda: der(params), repeats)
+    leaves = [float(v) for v in jax.tree_util.tree_leaves(g)]
+    return {"forward_s_median": float(np.median(tf)), f"{mode}_s_median": float(np.median(tg)),
+            "ratio": float(np.median(tg) / np.median(tf)), "all_finite": bool(np.all(np.isfinite(leaves))),
+            "steps": steps}
+
+
+def part_vmap(repeats, batch=32, n=16, steps=100):
+    import jax
+    import jax.numpy as jnp
+
+    cj, mesh, model = _scene(n)
+    s0 = cj.initial_state(model)
+    ks = jnp.linspace(50.0, 200.0, batch)
+    run = lambda k: cj.simulate(model, cj.ClothParams().replace(k_stretch=k), s0, dt=5e-3,
+                                n_frames=steps // 10, substeps=10, throw=False).x[-1]
+    batched = jax.jit(jax.vmap(run))
+    single = jax.jit(run)
+    jax.block_until_ready(batched(ks))
+    jax.block_until_ready(single(ks[0]))
+    _, tb = _timed(lambda: batched(ks), repeats)
+    _, tl = _timed(lambda: [single(k) for k in ks], repeats)
+    return {"vmap_s_median": float(np.median(tb)), "loop_s_median": float(np.median(tl)),
+            "speedup": float(np.median(tl) / np.median(tb)), "batch": batch, "mesh": f"{n}x{n}",
+            "steps": steps}
+
+
+def _run_part(name, args):
+    cmd = [sys.executable, "-m", "benchmarks.hanging66", "--part", name, "--repeats", str(args.repeats),
+           "--steps", str(args.steps), "--grad-steps", str(args.grad_steps)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise RuntimeError(f"benchmark part {name} failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--part", choices=["forward", "grad", "jacfwd", "vmap"])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--grad-steps", type=int, default=100)
+    ap.add_argument("--parts", default="forward,grad,jacfwd,vmap")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if args.part:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        if args.part == "forward":
+            out = part_forward(args.steps, args.repeats)
+        elif args.part == "vmap":
+            out = part_vmap(args.repeats)
+        else:
+            out = part_grad(args.grad_steps, args.repeats, args.part)
+        out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        print(json.dumps(out))
+        return
+    results = {}
+    for name in args.parts.split(","):
+        print(f"[hanging66] running {name} ...", flush=True)
+        results[name] = _run_part(name, args)
+        print(json.dumps(results[name], indent=2), flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,142 @@
+"""Forces against energies and finite differences, rigid motions, scale invariance."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import clothjax as cj
+from clothjax import forces
+from clothjax import layout as lay
+
+from .helpers import central_diff, perturbed_grid, rotation
+
+PARAMS = cj.ClothParams(k_stretch=100.0, k_shear=10.0, k_bend=1e-3, d_stretch=20.0, d_shear=2.0,
+                        d_bend=2e-4, k_drag=0.1)
+
+
+def _model(permute):
+    mesh, x = perturbed_grid(3, 3, permute=permute)
+    model = cj.make_model(mesh, gravity=(0.0, 0.0, 0.0))
+    assert model.tri_layout.is_stencil == (not permute)
+    return model, x
+
+
+def _no_damping(p):
+    return p.replace(d_stretch=0.0, d_shear=0.0, d_bend=0.0, k_drag=0.0)
+
+
+def _total_energy(model, p, x):
+    e = cj.energies(model.mesh, p, x)
+    return e["stretch"] + e["shear"] + e["bend"]
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_elastic_forces_are_minus_energy_gradient(permute):
+    model, x = _model(permute)
+    p = _no_damping(PARAMS)
+    f = np.asarray(forces.element_terms(model, p, jnp.asarray(x), jnp.zeros_like(x)).f)
+    for term, only in (("stretch", dict(k_shear=0.0, k_bend=0.0)), ("shear", dict(k_stretch=0.0, k_bend=0.0)),
+                       ("bend", dict(k_stretch=0.0, k_shear=0.0))):
+        pt = p.replace(**only)
+        ft = np.asarray(forces.element_terms(model, pt, jnp.asarray(x), jnp.zeros_like(x)).f)
+        grad = central_diff(lambda y: _total_energy(model, pt, jnp.asarray(y)), x, eps=1e-6)
+        np.testing.assert_allclose(ft.ravel(), -grad.ravel(), atol=1e-6 * max(1.0, np.abs(ft).max()),
+                                   err_msg=f"{term} force is not -dE/dx")
+    assert np.abs(f).max() > 1e-3
+
+
+def _dense(model, mat_tri, mat_bend):
+    n = model.n_vertices
+    st = model.structure
+    blocks = cj.sparse.assemble(st, jnp.zeros((3, 3, n)), mat_tri, mat_bend, model.tri_layout,
+                                model.bend_layout)
+    return cj.sparse.to_dense(st, blocks)
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_stiffness_blocks_match_finite_differences_of_force(permute):
+    model, x = _model(permute)
+    p = _no_damping(PARAMS)
+    terms = forces.element_terms(model, p, jnp.asarray(x), jnp.zeros_like(x))
+    K = -_dense(model, forces.triangle_blocks(terms.tri, p, 1.0, 0.0),
+                forces.bend_blocks(terms.bend, p, 1.0, 0.0))
+    fd = central_diff(lambda y: forces.element_terms(model, p, jnp.asarray(y), jnp.zeros_like(x)).f, x)
+    np.testing.assert_allclose(K, fd, atol=1e-5 * np.abs(K).max())
+    np.testing.assert_allclose(K, K.T, atol=1e-10 * np.abs(K).max())
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_damping_blocks_match_finite_differences_in_velocity(permute):
+    model, x = _model(permute)
+    rng = np.random.default_rng(3)
+    v = 0.1 * rng.standard_normal(x.shape)
+    terms = forces.element_terms(model, PARAMS, jnp.asarray(x), jnp.asarray(v))
+    D = -_dense(model, forces.triangle_blocks(terms.tri, PARAMS, 0.0, 1.0),
+                forces.bend_blocks(terms.bend, PARAMS, 0.0, 1.0))
+    fd = central_diff(lambda w: forces.element_terms(model, PARAMS, jnp.asarray(x), jnp.asarray(w)).f, v)
+    np.testing.assert_allclose(D, fd, atol=1e-6 * np.abs(D).max())
+
+
+def test_closed_form_bend_hessian_matches_autodiff():
+    mesh, x = perturbed_grid(3, 3, scale=0.5)
+    X = jnp.moveaxis(jnp.asarray(x)[mesh.bend_quads], (1, 2), (0, 1))
+    bf = forces.bend_factors(X)
+    theta = lambda y: cj.bend.dihedral_angle(y.reshape(4, 3)[:, :, None])[0]
+    for e in range(X.shape[-1]):
+        y = X[..., e].reshape(12)
+        np.testing.assert_allclose(np.asarray(bf.grad[..., e]).reshape(12), jax.grad(theta)(y), atol=1e-10)
+        np.testing.assert_allclose(np.asarray(bf.hess[..., e]).reshape(12, 12), jax.hessian(theta)(y),
+                                   atol=1e-8 * float(jnp.abs(bf.hess).max()))
+
+
+def test_energies_are_invariant_under_rigid_motion():
+    mesh, x = perturbed_grid(4, 4, scale=0.3)
+    R = rotation([1.0, 2.0, 0.5], 0.7)
+    y = x @ R.T + np.array([0.3, -1.0, 2.0])
+    e0, e1 = cj.energies(mesh, PARAMS, x), cj.energies(mesh, PARAMS, y)
+    for k in e0:
+        assert float(e0[k]) > 0
+        np.testing.assert_allclose(float(e1[k]), float(e0[k]), rtol=1e-10)
+
+
+@pytest.mark.parametrize("kind", ["translation", "rotation"])
+def test_damping_forces_vanish_under_rigid_motion(kind):
+    mesh, x = perturbed_grid(4, 4, scale=0.3)
+    model = cj.make_model(mesh, gravity=(0.0, 0.0, 0.0))
+    if kind == "translation":
+        v = np.tile([0.4, -0.2, 0.9], (len(x), 1))
+    else:
+        v = np.cross(np.array([0.3, -1.2, 0.8]), x - x.mean(0))
+    p_damp = PARAMS.replace(k_drag=0.0)
+    p_none = _no_damping(PARAMS)
+    f_damp = forces.element_terms(model, p_damp, jnp.asarray(x), jnp.asarray(v)).f
+    f_none = forces.element_terms(model, p_none, jnp.asarray(x), jnp.asarray(v)).f
+    np.testing.assert_allclose(np.asarray(f_damp), np.asarray(f_none), atol=1e-10)
+
+
+@pytest.mark.parametrize("deform", ["stretch", "shear"])
+def test_uniform_deformation_energy_is_unchanged_by_refinement_only_with_sqrt_area(deform):
+    mesh = cj.grid_mesh(3, 3, 0.6, 0.6)
+    F = np.array([[1.1, 0.0, 0.0], [0.0, 0.95, 0.0], [0.0, 0.0, 1.0]]) if deform == "stretch" else \
+        np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    x = np.asarray(mesh.x_rest) @ F.T
+    fine, x_fine = cj.refine_1to4(mesh, x)
+    p = PARAMS.replace(k_bend=0.0)
+    for scaling, same in (("sqrt", True), ("baraff_witkin", False)):
+        e0 = cj.energies(mesh, p, x, scaling)[deform]
+        e1 = cj.energies(fine, p, x_fine, scaling)[deform]
+        assert float(e0) > 0
+        if same:
+            np.testing.assert_allclose(float(e1), float(e0), rtol=1e-10)
+        else:
+            np.testing.assert_allclose(float(e1), float(e0) / 4.0, rtol=1e-10)
+
+
+def test_element_energies_in_layout_match_element_order():
+    mesh, x = perturbed_grid(4, 3, scale=0.3)
+    model = cj.make_model(mesh)
+    terms = forces.element_terms(model, PARAMS, jnp.asarray(x), jnp.zeros_like(x))
+    e_st, e_sh, e_b = forces.element_energies(mesh, PARAMS, jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(lay.to_elements(model.tri_layout, terms.e_stretch)), e_st, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(lay.to_elements(model.bend_layout, terms.e_bend)), e_b, rtol=1e-12)

@@ -1,0 +1,63 @@
+"""Reverse- and forward-mode gradients of a 20-step rollout against finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import clothjax as cj
+from clothjax.params import PARAM_FIELDS
+
+N = 3
+MESH = cj.grid_mesh(N, N, 0.3, 0.3)
+MODEL = cj.make_model(MESH, pins=[N * (N + 1), (N + 1) * (N + 1) - 1])
+SOLVER = cj.SolverConfig(cg_tol=1e-12, cg_max_iter=500)
+P0 = cj.ClothParams(k_stretch=50.0, k_shear=5.0, k_bend=1e-3, d_stretch=5.0, d_shear=1.0,
+                    d_bend=1e-4, k_drag=0.5, density=0.15, b_u=1.0, b_v=1.0)
+TARGET = np.asarray(MESH.x_rest) + np.array([0.0, 0.0, -0.05])
+
+
+def loss(params, x0):
+    out = cj.simulate(MODEL, params, cj.initial_state(MODEL, x=x0), dt=5e-3, n_frames=4,
+                      substeps=5, solver=SOLVER)
+    return jnp.sum((out.x - TARGET) ** 2) + jnp.sum(out.v[-1] ** 2)
+
+
+def test_reverse_forward_and_finite_difference_gradients_agree():
+    x0 = jnp.asarray(MESH.x_rest)
+    g_rev = jax.grad(loss)(P0, x0)
+    g_fwd = jax.jacfwd(loss)(P0, x0)
+    f = jax.jit(loss)
+    for name in PARAM_FIELDS:
+        p = float(getattr(P0, name))
+        eps = 1e-5 * max(abs(p), 1e-3)
+        fd = (f(P0.replace(**{name: p + eps}), x0) - f(P0.replace(**{name: p - eps}), x0)) / (2 * eps)
+        r, fw = float(getattr(g_rev, name)), float(getattr(g_fwd, name))
+        scale = max(abs(float(fd)), 1e-8)
+        assert abs(r - float(fd)) <= 1e-4 * scale + 1e-9, (name, r, float(fd))
+        assert abs(fw - r) <= 1e-8 * scale + 1e-12, (name, fw, r)
+
+
+def test_initial_state_gradient_matches_directional_difference():
+    x0 = jnp.asarray(MESH.x_rest)
+    d = jnp.asarray(np.random.default_rng(1).standard_normal(x0.shape)) * 1e-2
+    g = jax.grad(loss, argnums=1)(P0, x0)
+    _, jv = jax.jvp(lambda x: loss(P0, x), (x0,), (d,))
+    f = jax.jit(loss)
+    eps = 1e-4
+    fd = (f(P0, x0 + eps * d) - f(P0, x0 - eps * d)) / (2 * eps)
+    np.testing.assert_allclose(float(jnp.sum(g * d)), float(fd), rtol=1e-5)
+    np.testing.assert_allclose(float(jv), float(fd), rtol=1e-5)
+
+
+def test_checkpointed_rollout_gives_the_same_gradient():
+    x0 = jnp.asarray(MESH.x_rest)
+
+    def loss_ck(params):
+        out = cj.simulate(MODEL, params, cj.initial_state(MODEL, x=x0), dt=5e-3, n_frames=4,
+                          substeps=5, solver=SOLVER, checkpoint_every=2)
+        return jnp.sum((out.x - TARGET) ** 2) + jnp.sum(out.v[-1] ** 2)
+
+    g1 = jax.grad(lambda p: loss(p, x0))(P0)
+    g2 = jax.grad(loss_ck)(P0)
+    for name in PARAM_FIELDS:
+        np.testing.assert_allclose(float(getattr(g2, name)), float(getattr(g1, name)), rtol=1e-10)

@@ -1,0 +1,101 @@
+"""Physics references: catenary, integrator orders, energy conservation, contact."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+import clothjax as cj
+
+
+def test_catenary_sag_within_two_percent():
+    L, D, W, nx, ny = 1.0, 0.7, 0.1, 24, 2
+    mesh = cj.grid_mesh(nx, ny, L, W)
+    uv = np.asarray(mesh.uv)
+    # Start from a sine-shaped hang of the right arc length (not the catenary).
+    u = uv[:, 0]
+    amp = brentq(lambda c: np.trapezoid(np.sqrt((D / L) ** 2 + (c * np.pi / L * np.cos(np.pi * np.linspace(0, L, 400) / L)) ** 2),
+                                        np.linspace(0, L, 400)) - L, 1e-3, 1.0)
+    x0 = np.stack([u * D / L, uv[:, 1], -amp * np.sin(np.pi * u / L)], axis=1)
+    ends = np.flatnonzero((np.abs(u) < 1e-12) | (np.abs(u - L) < 1e-12))
+    model = cj.make_model(mesh, pins=ends)
+    params = cj.ClothParams(k_stretch=2e4, k_shear=100.0, k_bend=1e-9, d_stretch=50.0, d_shear=1.0,
+                            d_bend=0.0, k_drag=2.0)
+    out = cj.simulate(model, params, cj.initial_state(model, x=x0), dt=1e-2, n_frames=12, substeps=50)
+    sag = -float(jnp.min(out.x[-1, :, 2]))
+    a = brentq(lambda a: 2 * a * np.sinh(D / (2 * a)) - L, 1e-3, 100.0)
+    expected = a * (np.cosh(D / (2 * a)) - 1)
+    assert float(jnp.max(jnp.abs(out.v[-1]))) < 1e-3, "did not settle"
+    assert abs(sag - expected) <= 0.02 * expected, (sag, expected)
+
+
+SOFT = cj.ClothParams(k_stretch=2.0, k_shear=1.0, k_bend=1e-4, d_stretch=0.0, d_shear=0.0,
+                      d_bend=0.0, k_drag=0.0)
+SWING_MESH = cj.grid_mesh(3, 3, 0.3, 0.3)
+SWING = cj.make_model(SWING_MESH, pins=[12])
+
+
+def _swing(integrator, dt, steps, params=SOFT, n_frames=1):
+    solver = cj.SolverConfig(integrator=integrator, cg_tol=1e-13, cg_max_iter=500)
+    return cj.simulate(SWING, params, cj.initial_state(SWING), dt=dt, n_frames=n_frames,
+                       substeps=steps // n_frames, solver=solver)
+
+
+@pytest.mark.parametrize("integrator,order", [("backward_euler", 1), ("bdf2", 2), ("midpoint", 2)])
+def test_measured_convergence_order(integrator, order):
+    T = 0.064
+    ref = _swing("midpoint", T / 512, 512).x[-1]
+    errs = []
+    for steps in (16, 32, 64):
+        errs.append(float(jnp.max(jnp.abs(_swing(integrator, T / steps, steps).x[-1] - ref))))
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(np.abs(rates - order) < 0.3), (integrator, errs, rates)
+
+
+def test_midpoint_conserves_energy_far_better_than_backward_euler():
+    drift = {}
+    for integrator in ("backward_euler", "midpoint"):
+        out = _swing(integrator, 5e-3, 100, n_frames=100)
+        s = out.stats
+        e = np.asarray(s.e_stretch + s.e_shear + s.e_bend + s.e_kinetic + s.e_gravity)
+        drift[integrator] = np.max(np.abs(e - e[0]))
+    assert drift["midpoint"] < 0.05 * drift["backward_euler"], drift
+
+
+def test_backward_euler_numerical_damping_grows_with_timestep():
+    ke = []
+    for steps in (40, 10):
+        out = _swing("backward_euler", 0.4 / steps, steps, n_frames=steps)
+        ke.append(float(np.max(np.asarray(out.stats.e_kinetic)[steps // 2:])))
+    assert ke[1] < ke[0]
+
+
+def test_cloth_comes_to_rest_on_ground_and_sphere():
+    mesh = cj.grid_mesh(6, 6, 0.6, 0.6)
+    x0 = np.asarray(mesh.x_rest) + np.array([-0.3, -0.3, 0.25])
+    sphere = cj.Sphere(center=(0.0, 0.0, 0.1), radius=0.1, friction=0.5)
+    model = cj.make_model(mesh, colliders=[cj.Plane(friction=0.5), sphere], contact_thickness=2e-3)
+    params = cj.ClothParams(k_bend=1e-4)
+    out = cj.simulate(model, params, cj.initial_state(model, x=x0), dt=5e-3, n_frames=6, substeps=25)
+    x = np.asarray(out.x[-1])
+    assert x[:, 2].min() > -1e-3
+    r = np.linalg.norm(x - np.array([0.0, 0.0, 0.1]), axis=1)
+    assert r.min() > 0.1 - 1e-3
+    assert float(jnp.max(jnp.abs(out.v[-1]))) < 0.05
+    assert int(out.stats.n_contacts[-1]) > 10
+    assert x[:, 2].max() > 0.18  # draped over the sphere, not flattened
+
+
+def test_friction_holds_cloth_on_a_slope():
+    mesh = cj.grid_mesh(3, 3, 0.2, 0.2)
+    ang = np.deg2rad(20)
+    nrm = np.array([0.0, -np.sin(ang), np.cos(ang)])
+    R = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])
+    x0 = np.asarray(mesh.x_rest) @ R.T + 1e-3 * nrm
+    moved = {}
+    for mu in (0.0, 0.8):
+        model = cj.make_model(mesh, colliders=[cj.Plane(normal=nrm, friction=mu)])
+        out = cj.simulate(model, cj.ClothParams(), cj.initial_state(model, x=x0), dt=5e-3, n_frames=2,
+                          substeps=20)
+        moved[mu] = float(np.linalg.norm(np.asarray(out.x[-1]).mean(0) - x0.mean(0)))
+    assert moved[0.0] > 0.02 and moved[0.8] < 0.1 * moved[0.0], moved

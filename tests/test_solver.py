@@ -1,0 +1,94 @@
+"""MPCG against a dense solve, and every constraint type."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import clothjax as cj
+from clothjax import forces, sparse
+from clothjax.mpcg import filtered_solve
+
+from .helpers import perturbed_grid
+
+
+def _system(permute=False):
+    mesh, x = perturbed_grid(3, 3, permute=permute)
+    model = cj.make_model(mesh)
+    p = cj.ClothParams()
+    terms = forces.element_terms(model, p, jnp.asarray(x), jnp.zeros_like(x))
+    h = 5e-3
+    m = cj.vertex_masses(mesh, p)
+    blocks = sparse.assemble(model.structure, jnp.eye(3)[:, :, None] * m,
+                             forces.triangle_blocks(terms.tri, p, h * h, h),
+                             forces.bend_blocks(terms.bend, p, h * h, h), model.tri_layout, model.bend_layout)
+    b = h * np.asarray(terms.f)
+    return model, blocks, b
+
+
+def _constraints(n, rng):
+    S = np.tile(np.eye(3), (n, 1, 1))
+    z = np.zeros((n, 3))
+    S[0] = 0.0                                          # fixed
+    z[0] = [0.01, -0.02, 0.03]
+    nrm = np.array([0.0, 0.6, 0.8])                     # plane constraint
+    S[3] = np.eye(3) - np.outer(nrm, nrm)
+    z[3] = 0.05 * nrm
+    d = np.array([1.0, 0.0, 0.0])                       # line constraint
+    S[5] = np.outer(d, d)
+    z[5] = np.array([0.0, 0.02, -0.01])
+    return S, z
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_mpcg_matches_dense_constrained_solve(permute):
+    model, blocks, b = _system(permute)
+    n = model.n_vertices
+    S, z = _constraints(n, np.random.default_rng(0))
+    A = sparse.to_dense(model.structure, blocks)
+    np.testing.assert_allclose(A, A.T, atol=1e-12 * np.abs(A).max())
+    dv, info = filtered_solve(model.structure, blocks, jnp.asarray(b), jnp.asarray(S), jnp.asarray(z),
+                              tol=1e-12, max_iter=500)
+    dv = np.asarray(dv)
+    assert bool(info.converged) and int(info.iterations) > 0
+    # Reference: y = Δv − z in range(S) solving S A S y = S(b − A z).
+    Sb = np.zeros((3 * n, 3 * n))
+    for i in range(n):
+        Sb[3 * i:3 * i + 3, 3 * i:3 * i + 3] = S[i]
+    Ahat = Sb @ A @ Sb + np.eye(3 * n) - Sb
+    y = np.linalg.solve(Ahat, Sb @ (b.ravel() - A @ z.ravel()))
+    np.testing.assert_allclose(dv.ravel(), y + z.ravel(), atol=1e-10 * np.abs(dv).max())
+    # Every constraint is honoured exactly.
+    np.testing.assert_allclose(dv[0], z[0], atol=1e-14)
+    np.testing.assert_allclose(dv[3] @ np.array([0.0, 0.6, 0.8]), 0.05, atol=1e-14)
+    np.testing.assert_allclose(dv[5][1:], z[5][1:], atol=1e-14)
+    # The free vertices satisfy the unconstrained equations.
+    r = (A @ dv.ravel() - b.ravel()).reshape(n, 3)
+    free = [i for i in range(n) if i not in (0, 3, 5)]
+    np.testing.assert_allclose(r[free], 0.0, atol=1e-9 * np.abs(b).max())
+
+
+def test_dense_method_agrees_with_mpcg():
+    model, blocks, b = _system()
+    n = model.n_vertices
+    S, z = _constraints(n, None)
+    args = (model.structure, blocks, jnp.asarray(b), jnp.asarray(S), jnp.asarray(z))
+    a, _ = filtered_solve(*args, tol=1e-12, max_iter=500)
+    d, _ = filtered_solve(*args, method="dense")
+    np.testing.assert_allclose(np.asarray(a), np.asarray(d), atol=1e-11)
+
+
+def test_non_convergence_is_reported():
+    model, blocks, b = _system()
+    n = model.n_vertices
+    S = np.tile(np.eye(3), (n, 1, 1))
+    dv, info = filtered_solve(model.structure, blocks, jnp.asarray(b), jnp.asarray(S),
+                              jnp.zeros((n, 3)), tol=1e-12, max_iter=2)
+    assert int(info.iterations) == 2 and not bool(info.converged) and float(info.residual) > 1e-12
+
+
+def test_zero_rhs_gives_zero_without_nan():
+    model, blocks, b = _system()
+    n = model.n_vertices
+    S = jnp.tile(jnp.eye(3), (n, 1, 1))
+    dv, info = filtered_solve(model.structure, blocks, jnp.zeros((n, 3)), S, jnp.zeros((n, 3)))
+    assert np.all(np.asarray(dv) == 0.0) and bool(info.converged)
