@@ -12,11 +12,10 @@ def test_catenary_sag_within_two_percent():
     L, D, W, nx, ny = 1.0, 0.7, 0.1, 24, 2
     mesh = cj.grid_mesh(nx, ny, L, W)
     uv = np.asarray(mesh.uv)
-    # Start from a sine-shaped hang of the right arc length (not the catenary).
+    # Start from a "V" of the right length (uniformly unstretched, not the catenary).
     u = uv[:, 0]
-    amp = brentq(lambda c: np.trapezoid(np.sqrt((D / L) ** 2 + (c * np.pi / L * np.cos(np.pi * np.linspace(0, L, 400) / L)) ** 2),
-                                        np.linspace(0, L, 400)) - L, 1e-3, 1.0)
-    x0 = np.stack([u * D / L, uv[:, 1], -amp * np.sin(np.pi * u / L)], axis=1)
+    depth = np.sqrt((L / 2) ** 2 - (D / 2) ** 2)
+    x0 = np.stack([u * D / L, uv[:, 1], -depth * (1 - np.abs(2 * u / L - 1))], axis=1)
     ends = np.flatnonzero((np.abs(u) < 1e-12) | (np.abs(u - L) < 1e-12))
     model = cj.make_model(mesh, pins=ends)
     params = cj.ClothParams(k_stretch=2e4, k_shear=100.0, k_bend=1e-9, d_stretch=50.0, d_shear=1.0,
@@ -81,7 +80,8 @@ def test_cloth_comes_to_rest_on_ground_and_sphere():
     assert x[:, 2].min() > -1e-3
     r = np.linalg.norm(x - np.array([0.0, 0.0, 0.1]), axis=1)
     assert r.min() > 0.1 - 1e-3
-    assert float(jnp.max(jnp.abs(out.v[-1]))) < 0.05
+    ke = np.asarray(out.stats.e_kinetic)
+    assert ke[-1] < 0.05 * ke.max(), "the cloth did not settle"
     assert int(out.stats.n_contacts[-1]) > 10
     assert x[:, 2].max() > 0.18  # draped over the sphere, not flattened
 

@@ -1,0 +1,195 @@
+"""python -m capture.evaluate <capture_out_dir> <synthetic_folder> [--json PATH]
+
+Scores a capture.run result against the synthetic ground truth (``<synthetic_folder>/ground_truth.npz``):
+
+* counts per frame (visible area, initial, matched, verified features);
+* verified-match precision: share of verified features whose (u, v) is within 2 mm of the truth
+  at their pixel;
+* dense (u, v) RMS error (mm) over pixels where both the run and the truth have (u, v);
+* 3D RMS error (mm) of the points map over pixels where both have a point;
+* fraction of truly visible cloth pixels (truth tri_id >= 0) that the run parameterised;
+* disparity error before repair (raw stereo, where valid) and after hole filling + sub-pixel
+  (over the run's cloth mask; also on the raw-valid pixels only, and on the filled holes only):
+  RMS and mean absolute, pixels.
+
+Writes ``<capture_out_dir>/evaluation.json`` (or --json) and prints a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from capture import atomic
+from capture.outputs import read_capture
+
+PRECISION_TOL = 0.002   # metres: a verified feature is correct if its (u, v) is this close to the truth
+
+
+def read_ground_truth(folder) -> dict:
+    path = Path(folder)
+    path = path / "ground_truth.npz" if path.is_dir() else path
+    if not path.is_file():
+        raise FileNotFoundError(f"ground truth not found: {path} (write it with python -m capture.synth)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            gt = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: unreadable ground_truth.npz ({exc})") from exc
+    for key in ("uv", "points", "disparity", "tri_id", "frame_numbers"):
+        if key not in gt:
+            raise ValueError(f"{path}: lacks key '{key}'")
+    return gt
+
+
+def sample_truth(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear sample of a (H, W, C) truth map at pixels xy (N, 2); where a bilinear corner is
+    NaN (cloth edge) the nearest pixel is used; NaN if that is off the cloth too."""
+    H, W = field.shape[:2]
+    x = np.clip(xy[:, 0], 0, W - 1)
+    y = np.clip(xy[:, 1], 0, H - 1)
+    x0 = np.clip(np.floor(x).astype(int), 0, W - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, H - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    bil = ((1 - fx) * (1 - fy) * field[y0, x0] + fx * (1 - fy) * field[y0, x0 + 1]
+           + (1 - fx) * fy * field[y0 + 1, x0] + fx * fy * field[y0 + 1, x0 + 1])
+    near = field[np.round(y).astype(int), np.round(x).astype(int)]
+    return np.where(np.isfinite(bil), bil, near)
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan")
+
+
+def evaluate_frame(run: dict, k: int, gt: dict, g: int) -> dict:
+    """Scores of stored run frame k against truth frame g (see module doc)."""
+    tri = gt["tri_id"][g]
+    visible = tri >= 0
+    uv_gt, pts_gt, d_gt = gt["uv"][g].astype(np.float64), gt["points"][g].astype(np.float64), gt["disparity"][g]
+    uv, pts, mask = run["uv"][k].astype(np.float64), run["points"][k].astype(np.float64), run["mask"][k]
+    out = {"frame": int(run["frame_numbers"][k]), "visible_pixels_truth": int(visible.sum()),
+           "mask_pixels": int(mask.sum())}
+    for key in ("visible_area", "initial", "matched", "verified"):
+        if f"count_{key}" in run:
+            out[key] = int(run[f"count_{key}"][k])
+
+    sel = run["feat_frame"] == k
+    fxy, fuv = run["feat_pixel"][sel], run["feat_uv"][sel]
+    truth = sample_truth(uv_gt, fxy) if len(fxy) else np.zeros((0, 2))
+    err = np.linalg.norm(fuv - truth, axis=1)
+    known = np.isfinite(err)
+    out["verified_on_cloth"] = int(known.sum())
+    out["precision"] = float(np.mean(err[known] < PRECISION_TOL)) if known.any() else float("nan")
+    out["feature_uv_median_mm"] = float(np.median(err[known]) * 1e3) if known.any() else float("nan")
+
+    both = np.all(np.isfinite(uv), -1) & np.all(np.isfinite(uv_gt), -1)
+    out["dense_uv_rms_mm"] = _rms(np.linalg.norm(uv[both] - uv_gt[both], axis=1)) * 1e3
+    out["dense_uv_p95_mm"] = float(np.percentile(np.linalg.norm(uv[both] - uv_gt[both], axis=1), 95) * 1e3) \
+        if both.any() else float("nan")
+    both3 = np.all(np.isfinite(pts), -1) & np.all(np.isfinite(pts_gt), -1)
+    out["points_rms_mm"] = _rms(np.linalg.norm(pts[both3] - pts_gt[both3], axis=1)) * 1e3
+    out["parameterised_fraction"] = (float(np.mean(np.all(np.isfinite(uv[visible]), -1)))
+                                     if visible.any() else float("nan"))
+    out["mask_precision"] = float(np.mean(visible[mask])) if mask.any() else float("nan")
+
+    for name, key, region in (("raw", "disparity_raw", None), ("repaired", "disparity", mask)):
+        if key not in run:
+            continue
+        d = run[key][k].astype(np.float64)
+        ok = np.isfinite(d) & np.isfinite(d_gt) & (mask if region is None else region)
+        e = d[ok] - d_gt[ok]
+        out[f"disparity_{name}_rms_px"] = _rms(e)
+        out[f"disparity_{name}_mae_px"] = float(np.mean(np.abs(e))) if e.size else float("nan")
+        out[f"disparity_{name}_coverage"] = float(ok.sum() / max(1, int((mask & np.isfinite(d_gt)).sum())))
+    if "disparity_raw" in run and "disparity" in run:
+        # the repaired map on exactly the pixels where the raw map was valid: before/after on equal footing
+        raw, rep = run["disparity_raw"][k].astype(np.float64), run["disparity"][k].astype(np.float64)
+        ok = np.isfinite(raw) & np.isfinite(rep) & np.isfinite(d_gt) & mask
+        out["disparity_repaired_on_raw_valid_rms_px"] = _rms(rep[ok] - d_gt[ok])
+        holes = ~np.isfinite(raw) & np.isfinite(rep) & np.isfinite(d_gt) & mask
+        out["disparity_filled_holes_rms_px"] = _rms(rep[holes] - d_gt[holes])
+    return out
+
+
+def _mean(rows, key):
+    vals = [r[key] for r in rows if key in r and np.isfinite(r[key])]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def evaluate(capture_out, synthetic_folder) -> dict:
+    """Per-frame and overall scores (dict, JSON-ready)."""
+    run = read_capture(capture_out)
+    gt = read_ground_truth(synthetic_folder)
+    gt_index = {int(n): i for i, n in enumerate(gt["frame_numbers"])}
+    if run["uv"].shape[1:3] != gt["uv"].shape[1:3]:
+        raise ValueError(f"{capture_out}: capture grid {run['uv'].shape[1:3]} differs from ground truth grid "
+                         f"{gt['uv'].shape[1:3]} of {synthetic_folder}")
+    rows = []
+    for k, n in enumerate(run["frame_numbers"]):
+        if int(n) not in gt_index:
+            raise ValueError(f"{synthetic_folder}: ground truth has no frame {int(n)}")
+        rows.append(evaluate_frame(run, k, gt, gt_index[int(n)]))
+    # precision over all verified features pooled (frames weighted by their feature counts)
+    all_err = []
+    for k in range(len(run["frame_numbers"])):
+        sel = run["feat_frame"] == k
+        t = sample_truth(gt["uv"][gt_index[int(run["frame_numbers"][k])]].astype(np.float64), run["feat_pixel"][sel])
+        all_err.append(np.linalg.norm(run["feat_uv"][sel] - t, axis=1))
+    err = np.concatenate(all_err) if all_err else np.zeros(0)
+    err = err[np.isfinite(err)]
+    keys = [k for k in (rows[0] if rows else {}) if k != "frame"]
+    summary = {key: _mean(rows, key) for key in keys}
+    summary["precision"] = float(np.mean(err < PRECISION_TOL)) if err.size else float("nan")
+    summary["frames_evaluated"] = len(rows)
+    summary["frames_failed"] = [int(x) for x in run.get("failed_frames", [])]
+    if "initial" in summary and summary.get("initial"):
+        summary["verified_share_of_detected"] = summary["verified"] / summary["initial"]
+    return {"summary": summary, "frames": rows, "precision_tolerance_m": PRECISION_TOL}
+
+
+def format_summary(result: dict) -> str:
+    s = result["summary"]
+    lines = [f"frames evaluated: {s['frames_evaluated']}  failed: {s['frames_failed']}"]
+    for key, label, fmt in (
+        ("initial", "detected features / frame", "{:.0f}"), ("matched", "matched features / frame", "{:.0f}"),
+        ("verified", "verified features / frame", "{:.0f}"),
+        ("verified_share_of_detected", "verified / detected", "{:.1%}"),
+        ("precision", "verified precision (< 2 mm)", "{:.2%}"),
+        ("feature_uv_median_mm", "verified (u,v) median error, mm", "{:.2f}"),
+        ("dense_uv_rms_mm", "dense (u,v) RMS, mm", "{:.2f}"), ("points_rms_mm", "3D RMS, mm", "{:.2f}"),
+        ("parameterised_fraction", "visible cloth parameterised", "{:.1%}"),
+        ("disparity_raw_rms_px", "disparity RMS before repair, px", "{:.3f}"),
+        ("disparity_raw_coverage", "raw disparity coverage of mask", "{:.1%}"),
+        ("disparity_repaired_on_raw_valid_rms_px", "  after repair, same pixels, px", "{:.3f}"),
+        ("disparity_filled_holes_rms_px", "  after repair, filled holes, px", "{:.3f}"),
+        ("disparity_repaired_rms_px", "disparity RMS after repair (mask), px", "{:.3f}")):
+        if key in s:
+            lines.append(f"  {label:<40} {fmt.format(s[key])}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m capture.evaluate", description="Score a capture.run output "
+                                "against a synthetic capture's ground truth.")
+    p.add_argument("capture_out", help="capture.run output folder (with capture.npz)")
+    p.add_argument("synthetic_folder", help="synthetic capture folder (with ground_truth.npz)")
+    p.add_argument("--json", help="where to write the scores (default <capture_out>/evaluation.json)")
+    a = p.parse_args(argv)
+    try:
+        result = evaluate(a.capture_out, a.synthetic_folder)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(a.json) if a.json else Path(a.capture_out) / "evaluation.json"
+    atomic.write_text(out, json.dumps(result, indent=2))
+    print(format_summary(result))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,268 @@
+"""Camera rig: intrinsics, distortion and extrinsics of two or three calibrated cameras.
+
+Two file formats are read by :func:`load_rig`:
+
+1. **Our YAML** (written by :func:`save_rig`)::
+
+       cameras:
+         - name: cam0               # cameras[0] is the reference camera
+           image_size: [1024, 768]  # (width, height) pixels
+           K: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+           dist: [k1, k2, p1, p2, k3]   # OpenCV order; 4 values allowed (k3 = 0)
+           R: [[...], [...], [...]]     # world -> camera rotation
+           t: [tx, ty, tz]              # world -> camera translation, metres
+         - name: cam1               # cameras[1] is its stereo partner
+           ...
+
+2. **OpenCV FileStorage YAML** as written by ``cv2.FileStorage`` after
+   ``cv2.stereoCalibrate`` (first line ``%YAML:1.0``).  Accepted keys:
+
+   * ``K1``/``M1``/``cameraMatrix1``, ``D1``/``distCoeffs1`` -- camera 0 (the world frame);
+   * ``K2``/``M2``/``cameraMatrix2``, ``D2``/``distCoeffs2`` -- camera 1;
+   * ``R``, ``T`` -- camera 0 -> camera 1 (``X1 = R @ X0 + T``, metres), as stereoCalibrate returns;
+   * optional third camera: ``K3``/``M3``, ``D3``, ``R3``, ``T3`` (camera 0 -> camera 2);
+   * image size: ``image_size``/``imageSize``/``size`` (``[width, height]``), or
+     ``image_width`` + ``image_height``, or ``width`` + ``height``;
+   * optional ``names`` is not read; cameras are called ``cam0``, ``cam1``, ``cam2``.
+
+   Distortion vectors may hold 4, 5, 8, 12 or 14 coefficients; beyond the first five they
+   must be zero (this rig model keeps ``k1, k2, p1, p2, k3``).
+
+Every problem (missing key, wrong shape, singular intrinsics, non-rotation ``R``) raises
+``ValueError`` naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One calibrated pinhole camera with OpenCV distortion.
+
+    K: (3, 3) intrinsics, pixels.  dist: (5,) (k1, k2, p1, p2, k3).
+    R: (3, 3) world -> camera rotation.  t: (3,) world -> camera translation, metres
+    (``X_cam = R @ X_world + t``).  image_size: (width, height) pixels.
+    """
+
+    name: str
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    image_size: tuple[int, int]
+
+    @property
+    def centre(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates, metres."""
+        return -self.R.T @ self.t
+
+    def projection(self) -> np.ndarray:
+        """(3, 4) pinhole projection matrix K [R | t] (distortion not included)."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+
+@dataclass(frozen=True)
+class Rig:
+    """cameras[0] is the reference camera, cameras[1] its stereo partner, cameras[2] optional."""
+
+    cameras: tuple[Camera, ...]
+
+    def camera(self, name: str) -> Camera:
+        for cam in self.cameras:
+            if cam.name == name:
+                return cam
+        raise KeyError(f"rig has no camera named {name!r}; it has {[c.name for c in self.cameras]}")
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _array(value, shape, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: expected numbers of shape {shape}, got {value!r}") from exc
+    if arr.shape != shape:
+        if arr.size == int(np.prod(shape)):
+            arr = arr.reshape(shape)
+        else:
+            raise ValueError(f"{where}: expected shape {shape}, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: contains NaN or infinity")
+    return arr
+
+
+def _dist(value, where: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).ravel()
+    if arr.size not in (4, 5, 8, 12, 14):
+        raise ValueError(f"{where}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {arr.size}")
+    if arr.size > 5 and np.any(arr[5:] != 0):
+        raise ValueError(f"{where}: only (k1, k2, p1, p2, k3) are supported; coefficients beyond the "
+                         f"fifth must be zero, got {arr[5:].tolist()}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: contains NaN or infinity")
+    out = np.zeros(5)
+    out[: min(5, arr.size)] = arr[:5]
+    return out
+
+
+def _check_K(K: np.ndarray, where: str) -> None:
+    # A usable pinhole intrinsic matrix is upper triangular with positive focal lengths and
+    # last row (0, 0, 1); a zero focal length makes it singular (no inverse projection).
+    if abs(np.linalg.det(K)) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"{where}: singular intrinsics (need fx > 0, fy > 0, det K != 0), got {K.tolist()}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0 or K[2, 0] != 0:
+        raise ValueError(f"{where}: intrinsics must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                         f"got {K.tolist()}")
+
+
+def _check_R(R: np.ndarray, where: str) -> None:
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"{where}: not a rotation matrix (need R R^T = I, det R = +1)")
+
+
+def _size(value, where: str) -> tuple[int, int]:
+    arr = np.asarray(value).ravel()
+    if arr.size != 2 or not np.all(arr > 0) or not np.all(arr == np.round(arr)):
+        raise ValueError(f"{where}: expected [width, height] positive integers, got {value!r}")
+    return int(arr[0]), int(arr[1])
+
+
+def make_camera(name, K, dist, R, t, image_size, where: str = "camera") -> Camera:
+    """Build a validated :class:`Camera`; ``where`` prefixes error messages (file and key)."""
+    K = _array(K, (3, 3), f"{where}.K")
+    _check_K(K, f"{where}.K")
+    R = _array(R, (3, 3), f"{where}.R")
+    _check_R(R, f"{where}.R")
+    return Camera(name=str(name), K=K, dist=_dist(dist, f"{where}.dist"), R=R,
+                  t=_array(t, (3,), f"{where}.t"), image_size=_size(image_size, f"{where}.image_size"))
+
+
+# --------------------------------------------------------------------------- our YAML
+
+
+def _load_ours(path: Path, text: str) -> Rig:
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML ({exc})") from exc
+    if not isinstance(data, dict) or "cameras" not in data:
+        raise ValueError(f"{path}: expected a mapping with key 'cameras' (our rig YAML) or an OpenCV "
+                         f"FileStorage file starting with '%YAML:1.0'")
+    entries = data["cameras"]
+    if not isinstance(entries, list) or len(entries) < 2:
+        raise ValueError(f"{path}: key 'cameras' must list at least two cameras (reference and partner)")
+    cams = []
+    for i, entry in enumerate(entries):
+        where = f"{path}: cameras[{i}]"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where}: expected a mapping")
+        for key in ("K", "R", "t", "image_size"):
+            if key not in entry:
+                raise ValueError(f"{where}: missing key '{key}'")
+        cams.append(make_camera(entry.get("name", f"cam{i}"), entry["K"], entry.get("dist", [0] * 5),
+                                entry["R"], entry["t"], entry["image_size"], where))
+    names = [c.name for c in cams]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{path}: camera names must be unique, got {names}")
+    return Rig(tuple(cams))
+
+
+def save_rig(rig: Rig, path) -> None:
+    """Write ``rig`` as our YAML (atomically)."""
+    data = {"cameras": [{"name": c.name, "image_size": list(c.image_size), "K": c.K.tolist(),
+                         "dist": c.dist.tolist(), "R": c.R.tolist(), "t": c.t.tolist()}
+                        for c in rig.cameras]}
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        yaml.safe_dump(data, fh, sort_keys=False)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- OpenCV FileStorage
+
+
+def _fs_get(fs, path: Path, names: tuple[str, ...], required: bool = True):
+    """First present key of ``names`` in FileStorage ``fs`` as (key, float array) or (None, None)."""
+    for name in names:
+        node = fs.getNode(name)
+        if node.empty():
+            continue
+        if node.isSeq():
+            return name, np.array([node.at(i).real() for i in range(node.size())])
+        if node.isReal() or node.isInt():
+            return name, np.array(node.real())
+        mat = node.mat()
+        if mat is None:
+            raise ValueError(f"{path}: key '{name}' is not a matrix or number")
+        return name, np.asarray(mat, dtype=np.float64)
+    if required:
+        raise ValueError(f"{path}: missing key {' / '.join(repr(n) for n in names)}")
+    return None, None
+
+
+def _load_opencv(path: Path) -> Rig:
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as exc:
+        raise ValueError(f"{path}: OpenCV could not parse this FileStorage file ({exc})") from exc
+    if not fs.isOpened():
+        raise ValueError(f"{path}: OpenCV could not open this FileStorage file")
+    try:
+        key, size = _fs_get(fs, path, ("image_size", "imageSize", "size"), required=False)
+        if size is None:
+            for wk, hk in (("image_width", "image_height"), ("width", "height")):
+                _, w = _fs_get(fs, path, (wk,), required=False)
+                _, h = _fs_get(fs, path, (hk,), required=False)
+                if w is not None and h is not None:
+                    size, key = [float(w), float(h)], f"{wk}/{hk}"
+                    break
+        if size is None:
+            raise ValueError(f"{path}: missing image size (key 'image_size' = [width, height], or "
+                             f"'image_width' and 'image_height')")
+        image_size = _size(size, f"{path}: key '{key}'")
+        cams = []
+        for i, suffix in enumerate(("1", "2", "3")):
+            kname, K = _fs_get(fs, path, (f"K{suffix}", f"M{suffix}", f"cameraMatrix{suffix}"), required=i < 2)
+            if K is None:
+                break
+            dname, D = _fs_get(fs, path, (f"D{suffix}", f"distCoeffs{suffix}"), required=False)
+            if i == 0:
+                R, t = np.eye(3), np.zeros(3)
+                rname = tname = "(identity: camera 0 is the world frame)"
+            else:
+                rname, R = _fs_get(fs, path, ("R",) if i == 1 else ("R3", "R13"))
+                tname, t = _fs_get(fs, path, ("T",) if i == 1 else ("T3", "T13"))
+            where = f"{path}: camera {i} (keys {kname}, {dname}, {rname}, {tname})"
+            cams.append(make_camera(f"cam{i}", K, np.zeros(5) if D is None else D, R, t, image_size, where))
+    finally:
+        fs.release()
+    return Rig(tuple(cams))
+
+
+def load_rig(path) -> Rig:
+    """Read a rig file: our YAML or an OpenCV stereoCalibrate FileStorage YAML (see module doc).
+
+    Raises FileNotFoundError if missing, ValueError naming the file and key for bad content.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"rig file not found: {path}")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read rig file as text ({exc})") from exc
+    if text.lstrip().startswith("%YAML") or "!!opencv-matrix" in text or path.suffix.lower() == ".xml":
+        return _load_opencv(path)
+    return _load_ours(path, text)

@@ -1,0 +1,255 @@
+"""python -m capture.run <folder or capture.yaml> [--out DIR] [--method sad|sgbm] [--interp geodesic|capture_space]
+
+Per frame (thesis ch. 4-5): read -> rectify -> disparity -> mask -> hole fill -> sub-pixel ->
+points -> features -> seed_and_grow -> verify -> parameterise.  Results:
+
+* ``DIR/frames/NNN.npz``: each finished frame, written atomically as soon as it is done; on a
+  restart, frames already there (made with the same options) are kept and not recomputed;
+* ``DIR/capture.npz``: all finished frames assembled (capture.outputs, keys in capture/README.md);
+* ``DIR/diagnostics/NNN_{disparity,checker,density}.png``;
+* ``DIR/tables/``: per-frame counts (Table 6.1) and per-stage timings (Table 6.2) as txt/CSV,
+  and ``run_report.json`` with both plus the failed frames.
+
+A frame that fails (unreadable or wrong-size image, no cloth, too few features, an error in a
+stage) is reported with its file and reason, skipped, and listed in capture.npz
+``failed_frames``/``failed_reasons``; the run goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from capture import outputs
+from capture.diagnostics import write_frame_diagnostics
+from capture.features import detect_capture_features, detect_reference_features
+from capture.folder import CaptureFolder, load_capture, read_background, read_frame
+from capture.hole_fill import fill_holes
+from capture.parameterise import parameterise
+from capture.seed_and_grow import seed_and_grow
+from capture.stereo import cloth_mask, compute_disparity, disparity_to_points, rectify, rectify_images
+from capture.subpixel import subpixel_refine
+from capture.tables import write_tables
+from capture.verification import verify
+
+STAGES = ("read", "rectify", "disparity", "mask", "hole_fill", "subpixel", "points", "features", "matching",
+          "verification", "parameterisation")
+MIN_VERIFIED = 3   # a Delaunay triangulation (parameterisation) needs three features
+
+
+class FrameError(Exception):
+    """A frame that cannot be processed; the message names the file and the reason."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """method: stereo "sad" | "sgbm".  interp: "geodesic" | "capture_space" (§5.4, Fig 5.7).
+    min_disparity / num_disparities / block_size: stereo search (None: capture.yaml ``stereo``, else
+    0 / a sixth of the image width rounded up to 16 / 7).  min_cloth_pixels: fewer mask pixels
+    means "no cloth" (None: 0.2 % of the image).
+    subpixel: "thesis" (default) rounds to whole pixels, fills holes (§4.1) and runs the §4.2
+    optimisation (min ‖∇²(I+ΔI)‖², |ΔI| ≤ ½); "opencv" keeps the matcher's own 1/16-px
+    disparities and only fills holes. On 1024×768 synthetic captures the §4.2 step raised the
+    disparity RMS from 0.21 to 0.31 px (SAD's ±1 px outliers break its "correctly rounded"
+    premise) and took 100–190 s per frame; on 320×240 captures "opencv" lost frames in matching.
+    Neither is uniformly better yet, so the thesis method stays the default."""
+
+    method: str = "sad"
+    interp: str = "geodesic"
+    subpixel: str = "thesis"
+    min_disparity: int | None = None
+    num_disparities: int | None = None
+    block_size: int | None = None
+    min_cloth_pixels: int | None = None
+
+    def signature(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+class _Timer:
+    """Times named stages and advances a per-frame stage progress bar."""
+
+    def __init__(self, bar):
+        self.seconds: dict[str, float] = {}
+        self.bar = bar
+        self.stage = ""
+
+    def __call__(self, stage, fn, *args, **kwargs):
+        self.stage = stage
+        self.bar.set_postfix_str(stage)
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t0
+            self.bar.update(1)
+
+
+class CaptureRun:
+    """Everything shared by the frames of one run: folder, rectification, reference features."""
+
+    def __init__(self, capture: CaptureFolder, options: RunOptions):
+        self.capture, self.options = capture, options
+        self.rect = rectify(capture.rig)
+        W, H = self.rect.size
+        st = capture.stereo
+        self.stereo_kwargs = {
+            "method": options.method,
+            "min_disparity": options.min_disparity if options.min_disparity is not None else st.get("min_disparity", 0),
+            "num_disparities": (options.num_disparities if options.num_disparities is not None
+                                else st.get("num_disparities", 16 * int(np.ceil(W / 6 / 16)))),
+            "block_size": options.block_size if options.block_size is not None else st.get("block_size", 7),
+            "ref_is_left": self.rect.ref_is_left,
+        }
+        self.min_cloth = options.min_cloth_pixels if options.min_cloth_pixels is not None else int(0.002 * W * H)
+        bg = read_background(capture, 0)
+        self.rect_background = (None if bg is None else
+                                cv2.remap(bg, self.rect.map_ref[0], self.rect.map_ref[1], cv2.INTER_LINEAR))
+        self.reference_features = detect_reference_features(capture.reference)
+
+    def process(self, k: int, tm: _Timer) -> tuple[dict, dict]:
+        """Run every stage on the k-th frame; returns (per-frame record, diagnostics inputs)."""
+        cap, mpp = self.capture, self.capture.metres_per_pixel
+        number = int(cap.frame_numbers[k])
+        ref_file = cap.frame_paths[cap.rig.cameras[0].name][k]
+        try:
+            images = tm("read", read_frame, cap, k)
+        except (OSError, ValueError) as exc:
+            raise FrameError(str(exc)) from exc
+        rect_ref, rect_other = tm("rectify", rectify_images, self.rect, images[0], images[1])
+        thesis = self.options.subpixel == "thesis"
+        raw = tm("disparity", compute_disparity, rect_ref, rect_other, integer=thesis, **self.stereo_kwargs)
+        mask = tm("mask", cloth_mask, rect_ref, raw, rect_background=self.rect_background)
+        if mask.sum() < self.min_cloth:
+            raise FrameError(f"{ref_file}: no cloth found (cloth mask has {int(mask.sum())} pixels, "
+                             f"fewer than {self.min_cloth})")
+        filled = tm("hole_fill", fill_holes, raw, mask)
+        disp = tm("subpixel", subpixel_refine, filled, mask) if thesis else filled
+        points = tm("points", disparity_to_points, disp, self.rect)
+        feats = tm("features", detect_capture_features, rect_ref, mask)
+        matches = tm("matching", seed_and_grow, feats, self.reference_features, points, mask, metres_per_pixel=mpp)
+        keep = tm("verification", verify, matches, points, metres_per_pixel=mpp) if len(matches) else np.zeros(0, bool)
+        good = matches.subset(keep)
+        if len(good) < MIN_VERIFIED:
+            raise FrameError(f"{ref_file}: only {len(good)} verified features ({len(feats)} detected, "
+                             f"{len(matches)} matched); cannot parameterise")
+        uv = tm("parameterisation", parameterise, good.cap_xy, good.uv, points, mask, method=self.options.interp)
+        counts = {"visible_area": int(mask.sum()), "initial": len(feats), "matched": len(matches),
+                  "verified": len(good)}
+        rec = outputs.frame_record(
+            points=points, uv=uv, mask=mask, disparity_raw=raw, disparity=disp, feat_pixel=good.cap_xy,
+            feat_uv=good.uv, feat_xyz=good.xyz, feat_seed_group=good.seed_group, counts=counts,
+            timings=tm.seconds, frame_number=number, frame_time=float(cap.frame_times[k]))
+        rec["options"] = np.array(self.options.signature())
+        diag = {"image": rect_ref, "raw_disparity": raw, "disparity": disp, "mask": mask, "uv": uv,
+                "matched_uv": matches.uv, "verified_uv": good.uv}
+        return rec, diag
+
+
+def frame_path(out: Path, number: int) -> Path:
+    return out / "frames" / f"{number:03d}.npz"
+
+
+def _load_done(path: Path, signature: str) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        rec = outputs.read_frame(path)
+    except ValueError as exc:
+        tqdm.write(f"warning: {exc}; recomputing that frame")
+        return None
+    return rec if str(rec.get("options", "")) == signature else None
+
+
+def run_capture(source, out=None, options: RunOptions = RunOptions(), *, diagnostics: bool = True,
+                progress: bool = True) -> dict:
+    """Process every frame of a capture folder (or capture.yaml) into ``out`` (default
+    ``<folder>/capture_out``).  Returns the run report (also written to tables/run_report.json):
+    counts and timings per frame, failed frames with reasons, output paths."""
+    if options.method not in ("sad", "sgbm"):
+        raise ValueError(f"method: expected 'sad' or 'sgbm', got {options.method!r}")
+    if options.interp not in ("geodesic", "capture_space"):
+        raise ValueError(f"interp: expected 'geodesic' or 'capture_space', got {options.interp!r}")
+    if options.subpixel not in ("opencv", "thesis"):
+        raise ValueError(f"subpixel: expected 'opencv' or 'thesis', got {options.subpixel!r}")
+    capture = load_capture(source)
+    out = Path(out) if out is not None else capture.root / "capture_out"
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    setup_t0 = time.perf_counter()
+    run = CaptureRun(capture, options)
+    setup_seconds = time.perf_counter() - setup_t0
+    signature = options.signature()
+    records, failed, resumed = [], {}, []
+    frames_bar = tqdm(range(capture.n_frames), desc="frames", unit="frame", disable=not progress)
+    for k in frames_bar:
+        number = int(capture.frame_numbers[k])
+        path = frame_path(out, number)
+        done = _load_done(path, signature)
+        if done is not None:
+            records.append(done)
+            resumed.append(number)
+            continue
+        with tqdm(total=len(STAGES), desc=f"frame {number:03d}", leave=False, disable=not progress) as bar:
+            tm = _Timer(bar)
+            try:
+                rec, diag = run.process(k, tm)
+            except FrameError as exc:
+                failed[number] = str(exc)
+            except Exception as exc:   # any stage failure: report it and keep going with other frames
+                failed[number] = f"frame {number} ({capture.frame_paths[capture.rig.cameras[0].name][k]}): " \
+                                 f"{type(exc).__name__} in stage '{tm.stage}': {exc}"
+            else:
+                outputs.write_frame(path, rec)
+                records.append(rec)
+                if diagnostics:
+                    write_frame_diagnostics(out / "diagnostics", f"{number:03d}", reference=capture.reference,
+                                            metres_per_pixel=capture.metres_per_pixel, **diag)
+        if number in failed:
+            tqdm.write(f"SKIPPED frame {number}: {failed[number]}")
+    data = outputs.assemble(records, rig=capture.rig, rect=run.rect, metres_per_pixel=capture.metres_per_pixel,
+                            failed=failed)
+    outputs.write_capture(out / "capture.npz", data)
+    report = write_tables(out, data, setup_seconds=setup_seconds, resumed=resumed)
+    print(report["counts_text"])
+    print(report["timing_text"])
+    if failed:
+        print(f"{len(failed)} frame(s) skipped:")
+        for n, why in sorted(failed.items()):
+            print(f"  frame {n}: {why}")
+    return report
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m capture.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("source", help="capture folder or its capture.yaml")
+    p.add_argument("--out", help="output folder (default <folder>/capture_out)")
+    p.add_argument("--method", choices=("sad", "sgbm"), default="sad", help="stereo matcher")
+    p.add_argument("--interp", choices=("geodesic", "capture_space"), default="geodesic",
+                   help="(u,v) interpolation (thesis §5.4)")
+    p.add_argument("--subpixel", choices=("thesis", "opencv"), default="thesis",
+                   help="disparity refinement: thesis §4.2 optimisation (default) or the matcher's 1/16 px")
+    p.add_argument("--min-disparity", type=int)
+    p.add_argument("--num-disparities", type=int, help="multiple of 16")
+    p.add_argument("--block-size", type=int)
+    p.add_argument("--no-diagnostics", action="store_true", help="skip the PNGs")
+    a = p.parse_args(argv)
+    opts = RunOptions(method=a.method, interp=a.interp, subpixel=a.subpixel, min_disparity=a.min_disparity,
+                      num_disparities=a.num_disparities, block_size=a.block_size)
+    try:
+        report = run_capture(a.source, a.out, opts, diagnostics=not a.no_diagnostics)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 1 if not report["frames"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""Delaunay-voting verification (thesis §5.3) removes planted bad matches."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from capture.features import detect_capture_features, detect_reference_features
+from capture.seed_and_grow import seed_and_grow
+from capture.verification import EdgeVotes, delaunay_edges, reject_seed_errors, verify
+from tests.capture.match_fixtures import make_frame
+
+
+@pytest.fixture(scope="module")
+def matched():
+    frame = make_frame("fold", tilt_deg=30.0, seed=0)
+    ref = detect_reference_features(frame.reference)
+    cap = detect_capture_features(frame.image, frame.mask)
+    m = seed_and_grow(cap, ref, frame.points, frame.mask, metres_per_pixel=frame.metres_per_pixel)
+    err = np.linalg.norm(frame.uv_at(m.cap_xy) - m.uv, axis=1) * 1000.0
+    return frame, m, err
+
+
+def test_removes_corrupted_feature_matches(matched):
+    frame, m, err = matched
+    rng = np.random.default_rng(0)
+    bad = rng.random(len(m)) < 0.10
+    uv = m.uv.copy()
+    # Corrupt 10% of the matches' (u, v) by 1-5 cm in a random direction.
+    ang = rng.uniform(0, 2 * np.pi, bad.sum())
+    uv[bad] += rng.uniform(0.01, 0.05, bad.sum())[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    keep = verify(replace(m, uv=uv), frame.points, metres_per_pixel=frame.metres_per_pixel)
+    good = ~bad & (err < 2.0)
+    assert bad.sum() > 30
+    assert (~keep[bad]).mean() >= 0.95
+    assert keep[good].mean() >= 0.9
+
+
+def test_removes_a_bad_seed_group(matched):
+    frame, m, err = matched
+    # Plant a seed error: one region's matches form their own group, all consistently shifted
+    # by 3 cm in (u, v): internally consistent, wrong against every other group.
+    region = m.cap_xy[:, 0] < np.percentile(m.cap_xy[:, 0], 20)
+    uv = m.uv.copy()
+    uv[region] += [0.03, 0.0]
+    group = np.where(region, m.seed_group.max() + 1, m.seed_group)
+    keep = verify(replace(m, uv=uv, seed_group=group), frame.points,
+                  metres_per_pixel=frame.metres_per_pixel)
+    assert (~keep[region]).mean() >= 0.95
+    assert keep[~region & (err < 2.0)].mean() >= 0.9
+
+
+def test_clean_matches_mostly_kept_and_gross_errors_removed(matched):
+    frame, m, err = matched
+    keep = verify(m, frame.points, metres_per_pixel=frame.metres_per_pixel)
+    assert keep[err < 2.0].mean() >= 0.97
+    assert not keep[err > 10.0].any()
+
+
+def test_coincident_features_are_voted_on():
+    xy = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0], [10.0, 10.0]])
+    e = delaunay_edges(xy)
+    assert {tuple(x) for x in e if 4 in x} >= {(3, 4), (1, 4), (2, 4)}
+    assert len(delaunay_edges(xy[:2])) == 0
+    assert len(delaunay_edges(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))) == 0
+
+
+def test_bad_inputs(matched):
+    frame, m, _ = matched
+    with pytest.raises(ValueError, match="matches"):
+        verify({"uv": m.uv}, frame.points, metres_per_pixel=frame.metres_per_pixel)
+    with pytest.raises(ValueError, match="points"):
+        verify(m, frame.points[..., 0], metres_per_pixel=frame.metres_per_pixel)
+    with pytest.raises(ValueError, match="threshold"):
+        verify(m, frame.points, metres_per_pixel=frame.metres_per_pixel, threshold=2.0)
+    empty = m.subset(np.zeros(len(m), bool))
+    assert verify(empty, frame.points, metres_per_pixel=frame.metres_per_pixel).shape == (0,)
+
+
+def test_seed_error_stage_drops_whole_group_alone(matched):
+    frame, m, err = matched
+    region = m.cap_xy[:, 1] < np.percentile(m.cap_xy[:, 1], 25)
+    uv = m.uv.copy()
+    uv[region] += [0.0, -0.04]
+    bad_group = m.seed_group.max() + 1
+    planted = replace(m, uv=uv, seed_group=np.where(region, bad_group, m.seed_group))
+    votes = EdgeVotes(planted, frame.points, 0.1, frame.metres_per_pixel)
+    alive = reject_seed_errors(np.arange(len(m)), votes, 0.7)
+    assert not np.isin(np.flatnonzero(region), alive).any()
+    assert np.isin(np.flatnonzero(~region), alive).all()
