@@ -25,24 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from capture import atomic
-from capture.outputs import read_capture
+from capture.outputs import load_npz, read_capture
 
 PRECISION_TOL = 0.002   # metres: a verified feature is correct if its (u, v) is this close to the truth
 
 
 def read_ground_truth(folder) -> dict:
-    path = Path(folder)
-    path = path / "ground_truth.npz" if path.is_dir() else path
-    if not path.is_file():
-        raise FileNotFoundError(f"ground truth not found: {path} (write it with python -m capture.synth)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            gt = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: unreadable ground_truth.npz ({exc})") from exc
-    for key in ("uv", "points", "disparity", "tri_id", "frame_numbers"):
-        if key not in gt:
-            raise ValueError(f"{path}: lacks key '{key}'")
+    _, gt = load_npz(folder, "ground_truth.npz", ("uv", "points", "disparity", "tri_id", "frame_numbers"),
+                     hint=" (write it with python -m capture.synth)")
     return gt
 
 

@@ -38,6 +38,19 @@ def _shifted(a: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
     return out
 
 
+def check_disparity_region(disparity, region) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a ``(H, W)`` disparity map and its bool ``region``; returns them as arrays."""
+    d = np.asarray(disparity, dtype=np.float64)
+    reg = np.asarray(region)
+    if d.ndim != 2:
+        raise ValueError(f"disparity: expected a (H, W) array, got shape {d.shape}")
+    if reg.shape != d.shape:
+        raise ValueError(f"region: expected shape {d.shape} (same as disparity), got {reg.shape}")
+    if reg.dtype != bool:
+        raise ValueError(f"region: expected a bool mask, got dtype {reg.dtype}")
+    return d, reg
+
+
 def fill_holes(disparity, region) -> np.ndarray:
     """Fill NaN holes of a disparity map inside the cloth region by solving Laplace's equation.
 
@@ -47,14 +60,7 @@ def fill_holes(disparity, region) -> np.ndarray:
     harmonic interpolant of their known neighbours, NaN outside the region and in hole
     components that touch no known pixel of the region.
     """
-    d = np.asarray(disparity, dtype=np.float64)
-    reg = np.asarray(region)
-    if d.ndim != 2:
-        raise ValueError(f"disparity: expected a (H, W) array, got shape {d.shape}")
-    if reg.shape != d.shape:
-        raise ValueError(f"region: expected shape {d.shape} (same as disparity), got {reg.shape}")
-    if reg.dtype != bool:
-        raise ValueError(f"region: expected a bool mask, got dtype {reg.dtype}")
+    d, reg = check_disparity_region(disparity, region)
     known = reg & np.isfinite(d)
     holes = reg & ~known
     out = np.where(known, d, np.nan)

@@ -134,21 +134,28 @@ REQUIRED = ("points", "uv", "mask", "feat_pixel", "feat_uv", "feat_xyz", "feat_s
             "frame_numbers", "frame_times", "metres_per_pixel", "rig_K", "rig_R", "rig_t")
 
 
-def read_capture(path) -> dict:
-    """Load capture.npz into a dict of arrays; FileNotFoundError / ValueError naming the file."""
+def load_npz(path, default_name: str, required, *, hint: str = "") -> tuple[Path, dict]:
+    """Load ``path`` (or ``path/default_name`` for a folder) into a dict of arrays, checking
+    ``required`` keys; FileNotFoundError / ValueError naming the file."""
     path = Path(path)
     if path.is_dir():
-        path = path / "capture.npz"
+        path = path / default_name
     if not path.is_file():
-        raise FileNotFoundError(f"capture result not found: {path}")
+        raise FileNotFoundError(f"{default_name.removesuffix('.npz').replace('_', ' ')} not found: {path}{hint}")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: unreadable capture.npz ({exc})") from exc
-    missing = [k for k in REQUIRED if k not in data]
+        raise ValueError(f"{path}: unreadable {default_name} ({exc})") from exc
+    missing = [k for k in required if k not in data]
     if missing:
-        raise ValueError(f"{path}: not a capture.npz, lacks keys {missing}")
+        raise ValueError(f"{path}: not a {default_name}, lacks keys {missing}")
+    return path, data
+
+
+def read_capture(path) -> dict:
+    """Load capture.npz into a dict of arrays; FileNotFoundError / ValueError naming the file."""
+    path, data = load_npz(path, "capture.npz", REQUIRED)
     F = len(data["frame_numbers"])
     for key in ("points", "uv", "mask"):
         if data[key].shape[0] != F:

@@ -56,6 +56,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
 
+from capture.hole_fill import check_disparity_region
+
 __all__ = ["subpixel_refine", "laplacian_matrix", "objective"]
 
 _OFFSETS = ((-1, 0), (1, 0), (0, -1), (0, 1))
@@ -94,14 +96,7 @@ def objective(disparity, region) -> float:
 
 
 def _prepare(disparity, region):
-    d = np.asarray(disparity, dtype=np.float64)
-    reg = np.asarray(region)
-    if d.ndim != 2:
-        raise ValueError(f"disparity: expected a (H, W) array, got shape {d.shape}")
-    if reg.shape != d.shape:
-        raise ValueError(f"region: expected shape {d.shape} (same as disparity), got {reg.shape}")
-    if reg.dtype != bool:
-        raise ValueError(f"region: expected a bool mask, got dtype {reg.dtype}")
+    d, reg = check_disparity_region(disparity, region)
     return d, reg & np.isfinite(d)
 
 
