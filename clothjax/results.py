@@ -11,6 +11,7 @@ from .forces import FORCE_TERMS
 
 SUCCESS = 0
 NONFINITE = 1
+SOLVE_FAILED = 2
 
 # What became non-finite first: the force terms, then the linear solve itself.
 FAILURE_TERMS = FORCE_TERMS + ("linear solve", "initial state")
@@ -20,7 +21,11 @@ class SimulationError(RuntimeError):
     """A rollout produced NaN or Inf."""
 
 
-def describe_failure(step: int, term: int, t: float) -> str:
+def describe_failure(step: int, term: int, t: float, code: int = NONFINITE) -> str:
+    if code == SOLVE_FAILED:
+        return (f"simulation failed at step {step} (t = {t:.6g} s): the MPCG linear solve broke down "
+                "(final relative residual above 1: the implicit system is not positive definite, "
+                "typically stiff cloth under strong compression). Try a smaller timestep or more damping.")
     name = FAILURE_TERMS[term] if 0 <= term < len(FAILURE_TERMS) else "unknown"
     return (f"simulation became non-finite at step {step} (t = {t:.6g} s): the {name} "
             f"{'force ' if term < len(FORCE_TERMS) else ''}term exploded. Try a smaller "

@@ -12,7 +12,8 @@ from jaxtyping import Array, Float, Int
 
 from .model import ClothModel, Control, State, no_control
 from .params import ClothParams
-from .results import FAILURE_TERMS, NONFINITE, SUCCESS, SimulationError, describe_failure
+from .results import (FAILURE_TERMS, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError,
+                      describe_failure)
 from .step import SolverConfig, StepStats, step
 
 
@@ -23,7 +24,9 @@ class Rollout(eqx.Module):
     x, v: ``(n_frames, n_vert, 3)`` positions (m) and velocities (m/s) at the frames.
     stats: :class:`~clothjax.step.StepStats` with ``(n_steps,)`` leaves.
     final_state: the :class:`~clothjax.model.State` after the last step.
-    result: ``SUCCESS`` (0) or ``NONFINITE`` (1).
+    result: ``SUCCESS`` (0), ``NONFINITE`` (1) or ``SOLVE_FAILED`` (2: an MPCG solve broke
+        down — its final relative residual exceeded 1, i.e. the system was not positive
+        definite — and its result was discarded).
     failed_step: first step whose result was non-finite (−1 if none); the state is
         frozen at the last finite one from then on.
     failed_term: index into :data:`~clothjax.results.FAILURE_TERMS` (−1 if none).
@@ -53,22 +56,28 @@ class _Carry(eqx.Module):
     state: State
     failed_step: Int[Array, ""]
     failed_term: Int[Array, ""]
+    result: Int[Array, ""]
     n_done: Int[Array, ""]
 
 
 def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
     new, stats = step(model, params, carry.state, control, dt, cfg)
+    # A solve whose residual ends above its starting value (relative residual > 1) has broken
+    # down (an indefinite system); its result is discarded like a non-finite one.
+    solved = stats.cg_residual <= 1.0
     ok = (jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v))
-          & jnp.all(stats.finite_terms))
+          & jnp.all(stats.finite_terms) & solved)
     already = carry.failed_step >= 0
     first_bad = jnp.argmin(stats.finite_terms)  # first False; all True -> points at 0
     term = jnp.where(jnp.all(stats.finite_terms), FAILURE_TERMS.index("linear solve"), first_bad)
+    code = jnp.where(jnp.all(stats.finite_terms) & ~solved, SOLVE_FAILED, NONFINITE)
     newly = ~ok & ~already
     keep = ~ok | already
     state = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), carry.state, new)
     return _Carry(state=state,
                   failed_step=jnp.where(newly, carry.n_done, carry.failed_step),
                   failed_term=jnp.where(newly, term, carry.failed_term),
+                  result=jnp.where(newly, code, carry.result),
                   n_done=carry.n_done + 1), stats
 
 
@@ -90,6 +99,7 @@ def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, che
     init_ok = jnp.all(jnp.isfinite(state0.x)) & jnp.all(jnp.isfinite(state0.v))
     carry = _Carry(state=state0, failed_step=jnp.where(init_ok, -1, 0),
                    failed_term=jnp.where(init_ok, -1, len(FAILURE_TERMS) - 1),
+                   result=jnp.where(init_ok, SUCCESS, NONFINITE),
                    n_done=jnp.zeros((), jnp.int32))
     if checkpoint_every is None:
         carry, out = jax.lax.scan(frame, carry, None, length=n_frames)
@@ -106,8 +116,7 @@ def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, che
         out = jax.tree_util.tree_map(lambda a: a.reshape((n_frames,) + a.shape[2:]), out)
     xs, vs, ts, stats = out
     stats = jax.tree_util.tree_map(lambda a: a.reshape((n_frames * substeps,) + a.shape[2:]), stats)
-    result = jnp.where(carry.failed_step >= 0, NONFINITE, SUCCESS)
-    return Rollout(times=ts, x=xs, v=vs, stats=stats, final_state=carry.state, result=result,
+    return Rollout(times=ts, x=xs, v=vs, stats=stats, final_state=carry.state, result=carry.result,
                    failed_step=carry.failed_step, failed_term=carry.failed_term)
 
 
@@ -174,5 +183,5 @@ def _raise_on_failure(out: Rollout) -> Rollout:
         return eqx.branched_error_if(out, out.failed_step >= 0, jnp.maximum(out.failed_term, 0), msgs)
     if failed_step >= 0:
         t = float(out.stats.t[failed_step]) if failed_step < out.stats.t.shape[0] else 0.0
-        raise SimulationError(describe_failure(failed_step, int(out.failed_term), t))
+        raise SimulationError(describe_failure(failed_step, int(out.failed_term), t, int(out.result)))
     return out
