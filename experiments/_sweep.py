@@ -1,0 +1,108 @@
+"""One-parameter-at-a-time sweeps of the tablecloth drape (thesis §3.2.3–3.2.4).
+
+Every value of every swept parameter is one run on the same mesh, chunk size and solver,
+so the whole sweep shares one compilation (``params`` are traced). The Table 3.1 run is
+the baseline; each run's final drape is compared with the baseline's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import clothjax as cj
+from experiments import _common as C
+
+
+def run_sweep(sweeps: dict, cfg: dict, out, *, title: str) -> dict:
+    """Run and plot a sweep.
+
+    sweeps: parameter name → list of values (the Table 3.1 value is run once, as baseline).
+    cfg: ``n`` (patches per side), ``dt`` (s), ``duration`` (s).
+    Writes per parameter montages ``<param>_drapes.png`` (final drape, RGB energy), ``<param>_mid.png``
+    (energy at mid-swing of the baseline) and ``<param>_energies.png``; returns the numbers.
+    """
+    base = cj.ClothParams()
+    sc = C.tablecloth(cfg["n"])
+    baseline = C.run(sc, base, dt=cfg["dt"], duration=cfg["duration"], desc="baseline")
+    t_mid = C.mid_swing_time(baseline)
+    res = {"config": cfg, "t_mid_swing_baseline": t_mid, "baseline": _numbers(sc, baseline, baseline),
+           "sweeps": {}}
+    for name, values in sweeps.items():
+        b0 = float(getattr(base, name))
+        runs = {}
+        for v in values:
+            runs[v] = baseline if np.isclose(v, b0) else C.run(
+                sc, base.replace(**{name: v}), dt=cfg["dt"], duration=cfg["duration"],
+                desc=f"{name}={v:g}")
+        res["sweeps"][name] = {f"{v:g}": {"value": v, **_numbers(sc, runs[v], baseline)} for v in values}
+        finals, mids, labels = [], [], []
+        for v in values:
+            r, p = runs[v], base.replace(**{name: v})
+            tag = f"{name}={v:g}" + ("" if r.ok else f" (failed t={r.failed_t:.2f}s)")
+            fp, mp = out / f"{name}_{v:g}_final.png", out / f"{name}_{v:g}_mid.png"
+            C.render_energy(fp, sc, p, r.final, tag)
+            C.render_energy(mp, sc, p, C.frame_at(r, t_mid), f"{name}={v:g}, t={t_mid:.2f}s")
+            finals.append(fp)
+            mids.append(mp)
+            labels.append(tag)
+        C.montage(out / f"{name}_drapes.png", finals, labels, title=f"{title}: final drape ({name})",
+                  remove=True)
+        C.montage(out / f"{name}_mid.png", mids, labels,
+                  title=f"{title}: energy at t = {t_mid:.2f} s ({name})", remove=True)
+        C.plot_sweep(out / f"{name}_energies.png", {f"{v:g}": runs[v] for v in values},
+                     title=f"energies vs {name}")
+    return res
+
+
+def _numbers(sc, r, baseline) -> dict:
+    e = C.energy_series(r)
+    ok_steps = r.stats["t"].size
+    return {"run": r.summary(), **C.kinetic_decay(r), **C.corner_swing(r, sc.n),
+            "energy_final": {k: float(v[-1]) for k, v in e.items()} if ok_steps else None,
+            "energy_peak": {k: float(v.max()) for k, v in e.items()} if ok_steps else None,
+            "drape_difference_vs_baseline_m": C.drape_difference(r.final, sc.n, baseline.final, sc.n)}
+
+
+def table(sweep: dict, name: str) -> str:
+    """A markdown table of one swept parameter."""
+    f3 = C.fmt
+    rows = []
+    for k, p in sweep.items():
+        ef = p["energy_final"] or {}
+        rows.append(f"| {k} | {p['run']['ok']} | {f3(p['run']['failed_t'])} | {p['run']['failed_term'] or ''} | "
+                    f"{p['run']['cg_nonconverged_steps']} | {p['run']['halved_chunks']} | "
+                    f"{f3(ef.get('stretch'))} | {f3(ef.get('shear'))} | {f3(ef.get('kinetic'))} | "
+                    f"{f3(ef.get('bend'))} | {f3(p['ke_peak'])} | {f3(p['corner_overshoot'])} | "
+                    f"{f3(p['drape_difference_vs_baseline_m'])} |")
+    return (f"| {name} | ok | failed at (s) | failed term | CG non-conv. steps | halved chunks | "
+            "final stretch (J) | final shear (J) | final KE (J) | final bend (J) | KE peak (J) | "
+            "corner overshoot (m) | drape diff. vs Table 3.1 (m) |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
+
+
+def unsettled(res: dict, factor: float = 10.0) -> list:
+    """Runs that completed but did not settle: final kinetic or stretch energy more than
+    ``factor`` × the Table 3.1 run's (spurious energy in the drape). Returns labels."""
+    b = res["baseline"]["energy_final"]
+    out = []
+    for name, sw in res["sweeps"].items():
+        for k, p in sw.items():
+            e = p["energy_final"]
+            if p["run"]["ok"] and e and (e["kinetic"] > factor * b["kinetic"] or e["stretch"] > factor * b["stretch"]):
+                out.append(f"{name} = {k} (final KE {C.fmt(e['kinetic'])} J, stretch {C.fmt(e['stretch'])} J "
+                           f"vs {C.fmt(b['kinetic'])} J, {C.fmt(b['stretch'])} J; {p['run']['halved_chunks']} "
+                           "chunks halved)")
+    return out
+
+
+def caveat(res: dict) -> str:
+    """A sentence on how big a drape difference is meaningful: the smallest non-zero
+    difference of any completed run from the baseline (the corners are still swinging at
+    the end, so any change shifts the phase of the swing)."""
+    d = [p["drape_difference_vs_baseline_m"] for sw in res["sweeps"].values() for p in sw.values()
+         if p["run"]["ok"] and p["drape_difference_vs_baseline_m"] > 0]
+    ke = res["baseline"]["energy_final"]["kinetic"]
+    return (f"Drape differences are measured at t = {res['config']['duration']:g} s, when the Table 3.1 "
+            f"cloth still has {C.fmt(ke)} J of kinetic energy (the corners still swing gently): the "
+            f"smallest difference any parameter change produced is {C.fmt(min(d) if d else None)} m, so "
+            "differences of that order mean a shifted swing rather than a different drape.")
