@@ -435,6 +435,14 @@ def write_text(path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def finish(out, res: dict, args, observations) -> dict:
+    """Write ``results.json`` and, for full runs, ``observations.md``; returns ``res``."""
+    write_json(out / "results.json", res)
+    if not args.quick:
+        write_text(out / "observations.md", observations(res))
+    return res
+
+
 def fmt(x, digits: int = 3) -> str:
     """A number for observations.md (3 significant digits)."""
     if x is None:

@@ -194,10 +194,7 @@ def main(argv=None) -> dict:
                    "analytic_k_over_G_cylinder": 1.0, "analytic_k_over_G_twist_free": 4 / 3,
                    "analytic_k_over_G_twist_and_curl_free": 1.5}}
     plot_map(out / "G_vs_kbend.png", rows, cfg)
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 def plot_map(path, rows, cfg) -> None:

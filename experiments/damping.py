@@ -31,10 +31,7 @@ def main(argv=None) -> dict:
     out = C.out_dir(STUDY, args)
     sweeps = SWEEPS if not args.quick else {k: v[1:3] for k, v in SWEEPS.items()}
     res = run_sweep(sweeps, cfg, out, title="damping")
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 # %%

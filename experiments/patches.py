@@ -66,10 +66,7 @@ def main(argv=None) -> dict:
                        "energy_mean": {k: float(v.mean()) for k, v in C.energy_series(r).items()},
                        **C.corner_swing(r, n)}
     res = {"config": cfg, "finest": finest, "runs": per}
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 # %%

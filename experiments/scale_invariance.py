@@ -60,10 +60,7 @@ def main(argv=None) -> dict:
             labels.append(f"{scaling}, {n} x {n}")
     C.montage(out / "drapes.png", imgs, labels, cols=len(cfg["ns"]),
               title="final drape: B&W C ∝ a (top) vs thesis C ∝ √a (bottom)")
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 # %%

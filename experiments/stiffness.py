@@ -31,10 +31,7 @@ def main(argv=None) -> dict:
     cfg = QUICK if args.quick else FULL
     out = C.out_dir(STUDY, args)
     res = run_sweep(SWEEPS, cfg, out, title="stiffness")
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 # %%

@@ -59,10 +59,7 @@ def main(argv=None) -> dict:
            "energy_peak": {k: float(v.max()) for k, v in C.energy_series(r).items()},
            "kinetic_last_0.25s_mean": float(s["e_kinetic"][last].mean()),
            "contacts_final": int(s["n_contacts"][-1])}
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 # %%

@@ -78,10 +78,7 @@ def main(argv=None) -> dict:
 
     # %% numbers
     res = {"config": cfg, "t_mid_swing": t_mid, "runs": per}
-    C.write_json(out / "results.json", res)
-    if not args.quick:
-        C.write_text(out / "observations.md", observations(res))
-    return res
+    return C.finish(out, res, args, observations)
 
 
 # %%
