@@ -23,13 +23,12 @@ absolute error where both are known. Writes ``<out>/stereo_motorcycle.png``.
 from __future__ import annotations
 
 import argparse
-import io
 import time
 
 import cv2
 import numpy as np
 
-from capture.atomic import write_bytes
+from capture.atomic import write_figure
 from capture.hole_fill import fill_holes
 from capture.stereo import compute_disparity
 from capture.subpixel import subpixel_refine
@@ -85,10 +84,7 @@ def plot(path, left, gt, panels):
     for a in axes:
         a.axis("off")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
-    write_bytes(path, buf.getvalue())
+    write_figure(path, fig, dpi=90)
 
 
 def main(argv=None) -> None:

@@ -17,12 +17,11 @@ Writes ``<out>/subpixel.png`` (error maps and a cross-section in the style of th
 from __future__ import annotations
 
 import argparse
-import io
 import time
 
 import numpy as np
 
-from capture.atomic import write_bytes
+from capture.atomic import write_figure
 from capture.subpixel import objective, subpixel_refine
 
 
@@ -71,10 +70,7 @@ def plot(path, truth, q, refined):
     ax[2].set_title(f"row {row} (cf. thesis Fig. 4.4)")
     ax[2].legend()
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    write_bytes(path, buf.getvalue())
+    write_figure(path, fig, dpi=110)
 
 
 def main(argv=None) -> None:

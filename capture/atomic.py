@@ -35,3 +35,12 @@ def savez(path, *, compressed: bool = False, **arrays) -> None:
     """np.savez (or savez_compressed) to ``path`` atomically; no pickled objects."""
     with atomic_output(path) as tmp:
         (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+
+
+def write_figure(path, fig, *, dpi: int = 100) -> None:
+    """Save a matplotlib figure as PNG to ``path`` atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    plt.close(fig)
