@@ -1,11 +1,13 @@
 """Benchmark: the reference scene ``hanging66`` (issue 2) and gradient/vmap costs.
 
-    python -m benchmarks.hanging66 [--repeats 3] [--steps 200] [--json out.json]
+    python -m benchmarks.hanging66 [--repeats 3] [--steps 200] [--jacobian exact|projected]
+                                   [--parts forward,grad,jacfwd,vmap] [--json out.json]
 
 Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
 z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
 Table 3.1 parameters with density 0.1 kg/m²; backward Euler, h = 5 ms, MPCG
-tolerance 1e-2 (max 1,500); 200 steps from rest; float64 on the CPU.
+tolerance 1e-2 (max 1,500); 200 steps from rest; float64 on the CPU. ``--jacobian``
+picks the implicit system's Jacobian (``SolverConfig.jacobian``; default exact).
 
 Each part runs in a fresh subprocess so its compile time and peak memory (max RSS)
 are its own. Parts:
@@ -47,12 +49,13 @@ def _timed(f, repeats):
     return out, times
 
 
-def part_forward(steps, repeats):
+def part_forward(steps, repeats, jacobian):
     import jax
 
     cj, mesh, model = _scene()
     params, s0 = cj.ClothParams(), cj.initial_state(model)
-    run = lambda: cj.simulate(model, params, s0, dt=5e-3, n_frames=steps, substeps=1)
+    cfg = cj.SolverConfig(jacobian=jacobian)
+    run = lambda: cj.simulate(model, params, s0, dt=5e-3, n_frames=steps, substeps=1, solver=cfg)
     t = time.perf_counter()
     out = run()
     jax.block_until_ready(out.x)
@@ -65,23 +68,25 @@ def part_forward(steps, repeats):
             "stable": bool(int(out.result) == 0), "steps": steps}
 
 
-def _loss_fn(cj, model, steps):
+def _loss_fn(cj, model, steps, jacobian):
     import jax.numpy as jnp
 
     s0 = cj.initial_state(model)
+    cfg = cj.SolverConfig(jacobian=jacobian)
 
     def loss(params):
-        out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10, checkpoint_every=2)
+        out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10, checkpoint_every=2,
+                          solver=cfg)
         return jnp.mean(out.x[:, :, 2] ** 2)
 
     return loss
 
 
-def part_grad(steps, repeats, mode):
+def part_grad(steps, repeats, mode, jacobian):
     import jax
 
     cj, mesh, model = _scene()
-    loss = _loss_fn(cj, model, steps)
+    loss = _loss_fn(cj, model, steps, jacobian)
     params = cj.ClothParams()
     fwd = jax.jit(loss)
     der = jax.jit(jax.grad(loss) if mode == "grad" else jax.jacfwd(loss))
@@ -95,15 +100,16 @@ def part_grad(steps, repeats, mode):
             "steps": steps}
 
 
-def part_vmap(repeats, batch=32, n=16, steps=100):
+def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):
     import jax
     import jax.numpy as jnp
 
     cj, mesh, model = _scene(n)
     s0 = cj.initial_state(model)
     ks = jnp.linspace(50.0, 200.0, batch)
+    cfg = cj.SolverConfig(jacobian=jacobian)
     run = lambda k: cj.simulate(model, cj.ClothParams().replace(k_stretch=k), s0, dt=5e-3,
-                                n_frames=steps // 10, substeps=10, throw=False).x[-1]
+                                n_frames=steps // 10, substeps=10, throw=False, solver=cfg).x[-1]
     batched = jax.jit(jax.vmap(run))
     single = jax.jit(run)
     jax.block_until_ready(batched(ks))
@@ -117,7 +123,7 @@ def part_vmap(repeats, batch=32, n=16, steps=100):
 
 def _run_part(name, args):
     cmd = [sys.executable, "-m", "benchmarks.hanging66", "--part", name, "--repeats", str(args.repeats),
-           "--steps", str(args.steps), "--grad-steps", str(args.grad_steps)]
+           "--steps", str(args.steps), "--grad-steps", str(args.grad_steps), "--jacobian", args.jacobian]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"benchmark part {name} failed:\n{res.stderr[-3000:]}")
@@ -132,17 +138,19 @@ def main(argv=None):
     ap.add_argument("--grad-steps", type=int, default=100)
     ap.add_argument("--parts", default="forward,grad,jacfwd,vmap")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--jacobian", choices=["exact", "projected"], default="exact")
     args = ap.parse_args(argv)
     if args.part:
         import jax
 
         jax.config.update("jax_enable_x64", True)
         if args.part == "forward":
-            out = part_forward(args.steps, args.repeats)
+            out = part_forward(args.steps, args.repeats, args.jacobian)
         elif args.part == "vmap":
-            out = part_vmap(args.repeats)
+            out = part_vmap(args.repeats, args.jacobian)
         else:
-            out = part_grad(args.grad_steps, args.repeats, args.part)
+            out = part_grad(args.grad_steps, args.repeats, args.part, args.jacobian)
+        out["jacobian"] = args.jacobian
         out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         print(json.dumps(out))
         return

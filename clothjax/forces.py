@@ -11,6 +11,20 @@ Every internal force follows B&W 1998 eq. (7)/(11) from a condition function C:
 B&W §5.2 drop the non-symmetric ∂d/∂x = −k_d Σ_i Ċ_i ∂²C_i/∂x² from the implicit
 solve; so do we.
 
+**Two Jacobians for the implicit solve** (``jacobian=``). ``"exact"`` is the full
+∂f/∂x above. Its curvature part Σ_i C_i ∂²C_i/∂x² is indefinite whenever a stretch
+condition is negative (compression: the −C/‖w‖ (I − ŵŵᵀ) term), always for shear
+((cu cvᵀ + cv cuᵀ) ⊗ I has a negative eigenvalue for C_s ≠ 0) and for bend (θ∇²θ),
+so stiff or compressed cloth can make A = M − h D − h² K indefinite and CG break
+down. ``"projected"`` keeps the Gauss–Newton part k (∂C/∂x)ᵀ(∂C/∂x) of every term
+and, of the curvature part, only the stretch term with C clamped to max(C, 0)
+(tension), which is PSD: k s C₊ (I − ŵŵᵀ)/‖w‖. Every element matrix is then PSD, A is
+SPD for any state and step, and the step is a linearly implicit W-method (Choi & Ko
+2002 drop the compression term for the same reason). The forces are unchanged; only
+the linear solve's matrix differs, so the scheme stays consistent (first order for
+backward Euler; BDF2 and midpoint need ``"exact"`` for second order). The clamp makes the
+step map piecewise smooth: its derivative jumps where a stretch condition crosses 0.
+
 **Stretch and shear, in closed form.** With w_u = Σ_i cu_i x_i, w_v = Σ_i cv_i x_i
 (cu, cv from D⁻¹, see :func:`uv_weights`) and s the area factor:
 
@@ -60,6 +74,7 @@ from .stretch_shear import area_factor, conditions, deformation, uv_weights
 
 # Force terms, in the order of ``ElementTerms.finite`` (used to name an exploding term).
 FORCE_TERMS = ("stretch", "shear", "bend", "damping", "drag", "gravity")
+JACOBIANS = ("exact", "projected")
 
 
 class TriangleFactors(NamedTuple):
@@ -80,7 +95,8 @@ class TriangleFactors(NamedTuple):
 
 
 class BendFactors(NamedTuple):
-    """Per-quad θ, ∇θ ``(4, 3, *batch)`` and the symmetrised ∇²θ ``(4, 3, 4, 3, *batch)``."""
+    """Per-quad θ, ∇θ ``(4, 3, *batch)`` and the symmetrised ∇²θ ``(4, 3, 4, 3, *batch)``
+    (``None`` when not needed: the projected Jacobian drops it)."""
 
     theta: jax.Array
     grad: jax.Array
@@ -127,33 +143,76 @@ def triangle_factors(X, duv_inv, area, params, area_scaling) -> TriangleFactors:
                            wv_len=lv, g=g, n_hat=nrm / vec3.norm(nrm), area=area)
 
 
-def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight):
-    """``(3, 3, 3, 3, *batch)`` element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
-    stretch, shear, their damping and drag (drag enters with ``d_weight``)."""
+def _check_jacobian(jacobian):
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {JACOBIANS}, got {jacobian!r}")
+
+
+def _curvature(tf: TriangleFactors, jacobian):
+    """Stretch curvature weights s·C/‖w‖ (clamped to tension when projected) and the
+    shear curvature weight s·C_s (dropped when projected)."""
+    C_u, C_v, C_s = tf.C
+    if jacobian == "projected":
+        C_u, C_v, C_s = jnp.maximum(C_u, 0.0), jnp.maximum(C_v, 0.0), jnp.zeros_like(C_s)
+    return tf.s * C_u / tf.wu_len, tf.s * C_v / tf.wv_len, tf.s * C_s
+
+
+def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
+    """Element matrix (blocks ``[i][j]`` of ``(3, 3, *batch)``, see :func:`block_array`) k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
+    stretch, shear, their damping and drag (drag enters with ``d_weight``);
+    ``jacobian`` as in the module docstring."""
+    _check_jacobian(jacobian)
     s = tf.s
     eye = vec3.eye_like(tf.wu_hat)
+    ku, kv, ks = _curvature(tf, jacobian)
 
-    def stretch_matrix(w_hat, length, C):
-        # k_w·k_st[s² ŵŵᵀ + s C (I − ŵŵᵀ)/‖w‖] + d_w·d_st s² ŵŵᵀ
-        c_outer = k_weight * params.k_stretch * (s * s - s * C / length) + d_weight * params.d_stretch * s * s
-        return c_outer * _outer(w_hat, w_hat) + (k_weight * params.k_stretch * s * C / length) * eye
+    def stretch_matrix(w_hat, kc):
+        # k_w·k_st[s² ŵŵᵀ + s C (I − ŵŵᵀ)/‖w‖] + d_w·d_st s² ŵŵᵀ, kc = s C/‖w‖
+        c_outer = k_weight * params.k_stretch * (s * s - kc) + d_weight * params.d_stretch * s * s
+        c_eye = k_weight * params.k_stretch * kc
+        w = jnp.unstack(w_hat)
+        return [[c_outer * w[a] * w[b] + (c_eye if a == b else 0.0) for b in range(3)] for a in range(3)]
 
-    Mu = stretch_matrix(tf.wu_hat, tf.wu_len, tf.C[0])
-    Mv = stretch_matrix(tf.wv_hat, tf.wv_len, tf.C[1])
+    # Written entry by entry on unstacked components, one (3, 3, *batch) array per vertex
+    # pair (no broadcasting over the small vertex/component axes, no indexing into stacked
+    # arrays): reverse mode then transposes blocks and assembly into stacks and
+    # element-wise products, not into zero-padded full-size cotangents and reductions.
+    Mu = stretch_matrix(tf.wu_hat, ku)
+    Mv = stretch_matrix(tf.wv_hat, kv)
     c_g = k_weight * params.k_shear + d_weight * params.d_shear
-    c_s = k_weight * params.k_shear * s * tf.C[2]
-    drag = (d_weight * params.k_drag * tf.area / 9.0) * _outer(tf.n_hat, tf.n_hat)
-    cu, cv, g = tf.cu, tf.cv, tf.g
-    uu, vv = _outer(cu, cu), _outer(cv, cv)
-    uv = _outer(cu, cv) + _outer(cv, cu)
-    # [i, a, j, b]
-    return (uu[:, None, :, None] * Mu[None, :, None, :] + vv[:, None, :, None] * Mv[None, :, None, :]
-            + c_g * g[:, :, None, None] * g[None, None, :, :]
-            + (c_s * uv)[:, None, :, None] * eye[None, :, None, :] + drag[None, :, None, :])
+    c_s = k_weight * params.k_shear * ks
+    nh = jnp.unstack(tf.n_hat)
+    c_d = d_weight * params.k_drag * tf.area / 9.0
+    drag = [[c_d * nh[a] * nh[b] for b in range(3)] for a in range(3)]
+    cu, cv, g = jnp.unstack(tf.cu), jnp.unstack(tf.cv), _unstack2(tf.g)
+
+    def block(i, j):
+        uu, vv, uv = cu[i] * cu[j], cv[i] * cv[j], c_s * (cu[i] * cv[j] + cv[i] * cu[j])
+        return _stack33([[uu * Mu[a][b] + vv * Mv[a][b] + c_g * g[i][a] * g[j][b] + drag[a][b]
+                          + (uv if a == b else 0.0) for b in range(3)] for a in range(3)])
+
+    return [[block(i, j) for j in range(3)] for i in range(3)]
 
 
-def bend_factors(X) -> BendFactors:
-    """θ, its gradient and its Hessian in closed form (see the module docstring)."""
+def _unstack2(a):
+    """``(m, 3, *batch)`` -> nested lists ``[i][c]`` of ``(*batch)`` arrays."""
+    return [jnp.unstack(r) for r in jnp.unstack(a)]
+
+
+def _stack33(E):
+    """Nested lists ``E[a][b]`` of ``(*batch)`` arrays -> ``(3, 3, *batch)``."""
+    return jnp.stack([jnp.stack(row) for row in E])
+
+
+def block_array(B) -> Array:
+    """Element blocks as nested lists ``B[i][j]`` of ``(3, 3, *batch)`` arrays (what
+    :func:`triangle_blocks` and :func:`bend_blocks` return) -> ``(m, 3, m, 3, *batch)``."""
+    m = len(B)
+    return jnp.stack([jnp.stack([B[i][j] for j in range(m)], axis=1) for i in range(m)])
+
+
+def bend_factors(X, *, hessian: bool = True) -> BendFactors:
+    """θ, its gradient and (if ``hessian``) its Hessian in closed form (module docstring)."""
     e = X[1] - X[0]
     d0, d1 = X[2] - X[0], X[3] - X[0]
     n0, n1 = vec3.cross(e, d0), vec3.cross(d1, e)
@@ -166,6 +225,8 @@ def bend_factors(X) -> BendFactors:
     alpha = jnp.stack([l - t0, t0, -l, zero])
     beta = jnp.stack([l - t1, t1, zero, -l])
     grad = alpha[:, None] * a0[None] + beta[:, None] * a1[None]  # (4, 3, *B)
+    if not hessian:
+        return BendFactors(theta=dihedral_angle(X), grad=grad, hess=None)
 
     z3 = jnp.zeros_like(e)
     eye = vec3.eye_like(e)
@@ -191,13 +252,59 @@ def bend_factors(X) -> BendFactors:
     return BendFactors(theta=dihedral_angle(X), grad=grad, hess=Hs)
 
 
-def bend_blocks(bf: BendFactors, params, k_weight, d_weight):
-    """``(4, 3, 4, 3, *batch)`` element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
-    bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ."""
+def bend_blocks(bf: BendFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
+    """Element matrix (blocks ``[v][w]`` of ``(3, 3, *batch)``, see :func:`block_array`) k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
+    bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ (the θ∇²θ term is dropped
+    when ``jacobian="projected"``)."""
+    _check_jacobian(jacobian)
     c_g = k_weight * params.k_bend + d_weight * params.d_bend
+    g = _unstack2(bf.grad)
+    cg = [[c_g * g[v][a] for a in range(3)] for v in range(4)]
     c_h = k_weight * params.k_bend * bf.theta
-    g = bf.grad
-    return c_g * g[:, :, None, None] * g[None, None] + c_h * bf.hess
+    H = None if jacobian == "projected" else [jnp.unstack(h, axis=1) for h in jnp.unstack(bf.hess)]
+
+    def block(v, w):
+        gg = _stack33([[cg[v][a] * g[w][b] for b in range(3)] for a in range(3)])
+        return gg if H is None else gg + c_h * H[v][w]
+
+    return [[block(v, w) for w in range(4)] for v in range(4)]
+
+
+def stiffness_product(model, terms: "ElementTerms", params, u, *, jacobian: str = "exact"):
+    """(−∂f/∂x)·u ``(n_vert, 3)`` for a vertex field ``u (n_vert, 3)``, from the element
+    factors without forming the element matrices: the blocks of
+    :func:`triangle_blocks` / :func:`bend_blocks` (k_weight 1, d_weight 0) factor as
+
+        triangle: (−K u)_i = cu_i M_u ū_u + cv_i M_v ū_v + k_sh g_i (Σ_j g_j·u_j)
+                             + k_sh s C_s (cu_i ū_v + cv_i ū_u),   ū_u = Σ_j cu_j u_j, …
+        bend:     (−K u)_v = k_b [∇θ_v (∇θ·u) + θ Σ_w ∇²θ_vw u_w],
+
+    so the product costs O(m) per triangle instead of O(m²)."""
+    _check_jacobian(jacobian)
+    n = u.shape[0]
+    TL, BL = model.tri_layout, model.bend_layout
+    tf, bf = terms.tri, terms.bend
+    U = lay.gather(TL, u)
+    ku, kv, ks = _curvature(tf, jacobian)
+    ubar_u = sum(tf.cu[i] * U[i] for i in range(3))
+    ubar_v = sum(tf.cv[i] * U[i] for i in range(3))
+
+    def stretch_apply(w_hat, kc, w):
+        # M w / k_st = (s² − kc) ŵ (ŵ·w) + kc w
+        return params.k_stretch * ((tf.s * tf.s - kc) * vec3.dot(w_hat, w) * w_hat + kc * w)
+
+    Mu_u, Mv_v = stretch_apply(tf.wu_hat, ku, ubar_u), stretch_apply(tf.wv_hat, kv, ubar_v)
+    gu = params.k_shear * _contract(tf.g, U)
+    cs = params.k_shear * ks
+    y_tri = (tf.cu[:, None] * (Mu_u + cs * ubar_v)[None] + tf.cv[:, None] * (Mv_v + cs * ubar_u)[None]
+             + gu * tf.g)
+    Ub = lay.gather(BL, u)
+    y_bend = params.k_bend * _contract(bf.grad, Ub) * bf.grad
+    if jacobian == "exact":
+        H = bf.hess
+        y_bend = y_bend + params.k_bend * bf.theta * sum(
+            H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
+    return lay.scatter(TL, lay.mask(TL, y_tri), n) + lay.scatter(BL, lay.mask(BL, y_bend), n)
 
 
 def _contract(J, V):
@@ -205,13 +312,14 @@ def _contract(J, V):
     return sum(vec3.dot(J[i], V[i]) for i in range(J.shape[0]))
 
 
-def element_terms(model, params, x, v) -> ElementTerms:
+def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementTerms:
     """All forces, Jacobian factors and element energies at ``(x, v)``.
 
     Args:
         model: the :class:`~clothjax.model.ClothModel` (mesh, layouts, gravity, scaling).
         params: :class:`~clothjax.params.ClothParams`.
         x, v: ``(n_vert, 3)`` positions (m) and velocities (m/s).
+        bend_hessian: also compute ∇²θ (needed by the exact Jacobian only).
 
     Element-wise outputs (factors, energies) are in the model's element layouts;
     :func:`clothjax.layout.to_elements` maps them to element order.
@@ -233,7 +341,7 @@ def element_terms(model, params, x, v) -> ElementTerms:
     fd = (-params.k_drag * tf.area * vec3.dot(tf.n_hat, v_mean) / 3.0) * tf.n_hat
     f_dr = jnp.broadcast_to(fd[None], f_st.shape)
 
-    bf = bend_factors(lay.gather(BL, x))
+    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian)
     f_b = -params.k_bend * bf.theta * bf.grad
     f_db = -params.d_bend * _contract(bf.grad, lay.gather(BL, v)) * bf.grad
 

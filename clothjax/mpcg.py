@@ -37,9 +37,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 
 from . import vec3
 from .sparse import diagonal_blocks, matvec_cols, shifted
+
+
+SOLUTION_NAME = "mpcg_solution"
 
 
 class CGInfo(NamedTuple):
@@ -140,6 +144,8 @@ def _solve_jvp(offsets, options, primals, tangents):
     cols, diag_k, blocks, b, z, S9, P9, guess = primals
     d_blocks, db, dz = tangents[2:5]
     dv, info = _solve(offsets, options, cols, diag_k, blocks, b, z, S9, P9, guess)
+    # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
+    dv = checkpoint_name(dv, SOLUTION_NAME)
     tol, max_iter, method = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
     t_rhs = filt(db - A(dz) - matvec_cols(cols, offsets, d_blocks, dv))
@@ -175,11 +181,12 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     S = lax.stop_gradient(S)
     n = b.shape[0]
     eye = jnp.eye(3, dtype=b.dtype)
-    A_diag = diagonal_blocks(structure, blocks)
-    P = jnp.linalg.inv(jnp.einsum("nab,nbc,ncd->nad", S, A_diag, S) + eye - S)
+    A_diag = to_rows(diagonal_blocks(structure, blocks))
+    S9 = to_rows(S)
+    P9 = vec3.inv(vec3.matmul(vec3.matmul(S9, A_diag), S9) + eye[:, :, None] - S9)
     guess = jnp.zeros_like(b) if guess is None else lax.stop_gradient(guess)
     dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method), structure.cols,
                       structure.diag_k, blocks, b.T, z.T,
-                      to_rows(S), lax.stop_gradient(to_rows(P)), guess.T)
+                      S9, lax.stop_gradient(P9), guess.T)
     return dv.T.reshape(n, 3), info
 

@@ -25,7 +25,8 @@ def describe_failure(step: int, term: int, t: float, code: int = NONFINITE) -> s
     if code == SOLVE_FAILED:
         return (f"simulation failed at step {step} (t = {t:.6g} s): the MPCG linear solve broke down "
                 "(final relative residual above 1: the implicit system is not positive definite, "
-                "typically stiff cloth under strong compression). Try a smaller timestep or more damping.")
+                "typically stiff cloth under strong compression). Use SolverConfig(jacobian=\"projected\"), "
+                "whose system is positive definite for any state, or a smaller timestep.")
     name = FAILURE_TERMS[term] if 0 <= term < len(FAILURE_TERMS) else "unknown"
     return (f"simulation became non-finite at step {step} (t = {t:.6g} s): the {name} "
             f"{'force ' if term < len(FORCE_TERMS) else ''}term exploded. Try a smaller "

@@ -11,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .model import ClothModel, Control, State, no_control
+from .mpcg import SOLUTION_NAME
 from .params import ClothParams
 from .results import (FAILURE_TERMS, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError,
                       describe_failure)
@@ -89,8 +90,11 @@ def _largest_divisor_at_most(n: int, k: int) -> int:
 
 
 def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, checkpoint_every):
+    # Each step is rematerialised in reverse mode, except its MPCG solution Δv, which is
+    # saved: recomputing the step's residuals then costs element work, not another solve.
     one_step = jax.checkpoint(
-        lambda carry: _guarded_step(model, params, control, dt, cfg, carry))
+        lambda carry: _guarded_step(model, params, control, dt, cfg, carry),
+        policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME))
 
     def frame(carry, _):
         carry, stats = jax.lax.scan(lambda c, __: one_step(c), carry, None, length=substeps)

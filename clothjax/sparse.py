@@ -91,18 +91,18 @@ def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, ben
 
     Args:
         diag: ``(3, 3, n_vert)`` per-vertex diagonal blocks.
-        tri_mat, bend_mat: ``(m, 3, m, 3, *batch)`` element matrices, laid out as
-            ``tri_layout`` / ``bend_layout`` say.
+        tri_mat, bend_mat: element matrices as nested lists ``M[i][j]`` of ``(3, 3, *batch)``
+            blocks (:func:`clothjax.forces.triangle_blocks`), laid out as ``tri_layout`` /
+            ``bend_layout`` say.
     """
     if structure.offsets is not None and tri_layout.is_stencil and bend_layout.is_stencil:
         return _assemble_stencil(structure, diag, ((tri_mat, tri_layout), (bend_mat, bend_layout)))
     n, K = diag.shape[-1], structure.width
     parts = []
     for M, L in ((tri_mat, tri_layout), (bend_mat, bend_layout)):
-        M = lay.to_elements(L, M)  # (m, 3, m, 3, E)
         for i in range(L.m):
             for j in range(L.m):
-                parts.append(M[i, :, j, :].reshape(9, -1).T)
+                parts.append(lay.to_elements(L, M[i][j]).reshape(9, -1).T)
     parts.append(diag.reshape(9, n).T)
     vals = jnp.concatenate(parts)
     flat = jnp.zeros((n * K, 9), vals.dtype).at[structure.scatter_index].add(vals)
@@ -117,12 +117,14 @@ def _assemble_stencil(structure, diag, families):
     hi = max(max(0, max(max(d) for d in L.deltas)) for _, L in families)
     acc = [jnp.zeros((3, 3, n + lo + hi), diag.dtype) for _ in offsets]
     for M, L in families:
+        # Unstacked by group (its transpose is a stack, not zero-padded slices).
+        per_group = [[jnp.unstack(M[i][j], axis=2) for j in range(L.m)] for i in range(L.m)]
         for g, d in enumerate(L.deltas):
-            Mg = jnp.where(L.valid[g], M[..., g, :], 0.0)
             for i in range(L.m):
                 for j in range(L.m):
                     k = k_of[d[j] - d[i]]
-                    acc[k] = acc[k].at[:, :, lo + d[i]: lo + d[i] + n].add(Mg[i, :, j, :])
+                    Mg = jnp.where(L.valid[g], per_group[i][j][g], 0.0)
+                    acc[k] = acc[k].at[:, :, lo + d[i]: lo + d[i] + n].add(Mg)
     blocks = jnp.stack([a[:, :, lo: lo + n] for a in acc])
     return blocks.at[k_of[0]].add(diag)
 
@@ -159,17 +161,6 @@ def diagonal_blocks(structure: BlockStructure, blocks) -> Float[Array, "n_vert 3
     """The diagonal 3×3 block of every row, as ``(n_vert, 3, 3)``."""
     n = blocks.shape[-1]
     return jnp.moveaxis(blocks, -1, 1)[structure.diag_k, jnp.arange(n)]
-
-
-def element_matvec(families, u) -> Float[Array, "n_vert 3"]:
-    """Σ_e scatter(M_e · u_e) over ``families`` of ``(element matrix, layout)``."""
-    n = u.shape[0]
-    out = jnp.zeros_like(u)
-    for M, L in families:
-        ue = lay.gather(L, u)
-        y = sum(M[:, :, j, b] * ue[j, b] for j in range(L.m) for b in range(3))
-        out = out + lay.scatter(L, lay.mask(L, y), n)
-    return out
 
 
 def to_dense(structure: BlockStructure, blocks) -> np.ndarray:

@@ -9,12 +9,12 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .colliders import nearest_contact
-from .forces import bend_blocks, element_terms, triangle_blocks, vertex_masses
+from .forces import JACOBIANS, bend_blocks, element_terms, stiffness_product, triangle_blocks, vertex_masses
 from .integrators import INTEGRATORS, coefficients
 from .model import ClothModel, Control, State
 from .mpcg import filtered_solve
 from . import layout as lay
-from .sparse import assemble, element_matvec, matvec
+from .sparse import assemble, matvec
 from .stretch_shear import stretch_magnitudes
 
 
@@ -26,12 +26,17 @@ class SolverConfig:
     cg_tol: MPCG relative tolerance ε (thesis Table 3.1: 0.01).
     cg_max_iter: MPCG iteration cap.
     method: ``"mpcg"`` or ``"dense"`` (direct solve, tiny meshes only).
+    jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
+        semi-definite part only, so the implicit system is SPD for any state and step:
+        robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
+        BDF2 and midpoint keep second order only with ``"exact"``.
     """
 
     integrator: str = "backward_euler"
     cg_tol: float = 1e-2
     cg_max_iter: int = 1500
     method: str = "mpcg"
+    jacobian: str = "exact"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -42,6 +47,8 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.cg_max_iter must be a positive integer, got {self.cg_max_iter!r}")
         if self.method not in ("mpcg", "dense"):
             raise ValueError(f"SolverConfig.method must be 'mpcg' or 'dense', got {self.method!r}")
+        if self.jacobian not in JACOBIANS:
+            raise ValueError(f"SolverConfig.jacobian must be one of {JACOBIANS}, got {self.jacobian!r}")
 
 
 class StepStats(eqx.Module):
@@ -108,18 +115,19 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     mesh, st = model.mesh, model.structure
     x, v = state.x, state.v
     h = jnp.asarray(dt, x.dtype)
-    terms = element_terms(model, params, x, v)
+    jac = cfg.jacobian
+    terms = element_terms(model, params, x, v, bend_hessian=jac == "exact")
     m = vertex_masses(mesh, params).astype(x.dtype)
     lin = coefficients(cfg.integrator, state, h)
 
     # A = M − α h D − β h² K  (B&W eq. 16 and its BDF2/midpoint variants).
     a, b = lin.alpha * h, lin.beta * h * h
     TL, BL = model.tri_layout, model.bend_layout
-    blocks = assemble(st, jnp.eye(3, dtype=x.dtype)[:, :, None] * m, triangle_blocks(terms.tri, params, b, a),
-                      bend_blocks(terms.bend, params, b, a), TL, BL)
+    blocks = assemble(st, jnp.eye(3, dtype=x.dtype)[:, :, None] * m,
+                      triangle_blocks(terms.tri, params, b, a, jacobian=jac),
+                      bend_blocks(terms.bend, params, b, a, jacobian=jac), TL, BL)
     A_mv = lambda y: matvec(st, blocks, y.T).T
-    Ku = -element_matvec(((triangle_blocks(terms.tri, params, 1.0, 0.0), TL),
-                          (bend_blocks(terms.bend, params, 1.0, 0.0), BL)), lin.u)
+    Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
     rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)

@@ -45,3 +45,16 @@ def eye_like(a):
     """The identity as ``(3, 3, *batch)`` broadcastable against ``a`` (3, *batch)."""
     shape = (3, 3) + (1,) * (a.ndim - 1)
     return jnp.eye(3, dtype=a.dtype).reshape(shape)
+
+
+def inv(M):
+    """Inverse of ``(3, 3, *batch)`` matrices by the adjugate, adj(M)/det(M).
+
+    Element-wise, so XLA runs it as one loop (a batched LU is ~20× slower on CPU).
+    Callers guarantee non-singular M (SPD blocks)."""
+    c0 = cross(M[:, 1], M[:, 2])   # columns of M: M[:, k] is column k as (3, *batch)
+    c1 = cross(M[:, 2], M[:, 0])
+    c2 = cross(M[:, 0], M[:, 1])
+    det = dot(M[:, 0], c0)
+    # Row k of M⁻¹ is (col_{k+1} × col_{k+2}) / det.
+    return jnp.stack([c0, c1, c2]) / det

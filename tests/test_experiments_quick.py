@@ -2,7 +2,8 @@
 cantilever formula and its inversion are right.
 
 All quick studies use 6 × 6 tablecloths with 10-step chunks, so in this one process they
-share compiled rollouts.
+share compiled rollouts (one per solver configuration: the experiments' projected default,
+tablecloth's exact-Jacobian comparison, timestep's BDF2 and midpoint).
 """
 
 import json
@@ -36,9 +37,11 @@ def _load(out):
 STUDIES = {
     "tablecloth": (tablecloth, ["drape_mid_swing.png", "drape_rest.png", "energy_map_rest.png",
                                 "energy_map_flat_rest.png", "energies.png"],
-                   ["run", "ke_peak", "corner_overshoot", "energy_final"]),
-    "patches": (patches, ["drapes.png", "energy_maps.png", "energies.png"], ["runs", "finest"]),
-    "timestep": (timestep, ["mid_swing_backward_euler.png", "mid_swing_midpoint.png",
+                   ["run", "exact_jacobian_run", "tight_tolerance_run", "ke_peak", "corner_overshoot",
+                    "energy_final"]),
+    "patches": (patches, ["drapes.png", "energy_maps.png", "energies.png"],
+                ["runs", "finest", "table_3_1_tolerance_run"]),
+    "timestep": (timestep, ["mid_swing_backward_euler.png", "mid_swing_bdf2.png", "mid_swing_midpoint.png",
                             "energies_backward_euler.png", "damping_vs_h.png"], ["runs", "t_mid_swing"]),
     "stiffness": (stiffness, ["k_stretch_drapes.png", "k_shear_energies.png", "k_bend_mid.png"],
                   ["baseline", "sweeps"]),
@@ -63,7 +66,7 @@ def test_quick_mode_writes_outputs(name, tmp_path):
 
 def test_quick_drapes_fall_onto_the_table(tmp_path):
     res = tablecloth.main(["--quick", "--out", str(tmp_path)])
-    assert res["run"]["ok"]
+    assert res["run"]["ok"] and res["run"]["jacobian"] == "projected"
     # Starting 2 cm above the top, the free corners must fall (the centre is held by the table).
     assert res["corner_z_min"] < tablecloth.C.SCENE.table_height
     assert res["ke_peak"] > 0

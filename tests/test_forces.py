@@ -140,3 +140,57 @@ def test_element_energies_in_layout_match_element_order():
     e_st, e_sh, e_b = forces.element_energies(mesh, PARAMS, jnp.asarray(x))
     np.testing.assert_allclose(np.asarray(lay.to_elements(model.tri_layout, terms.e_stretch)), e_st, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(lay.to_elements(model.bend_layout, terms.e_bend)), e_b, rtol=1e-12)
+
+
+@pytest.mark.parametrize("permute", [False, True])
+@pytest.mark.parametrize("jacobian", ["exact", "projected"])
+def test_stiffness_product_matches_assembled_blocks(permute, jacobian):
+    # The factorised (−∂f/∂x)·u used in the right-hand side equals the element matrices'.
+    model, x = _model(permute)
+    rng = np.random.default_rng(3)
+    u = rng.standard_normal(x.shape)
+    terms = forces.element_terms(model, PARAMS, jnp.asarray(x), jnp.zeros_like(x))
+    K = _dense(model, forces.triangle_blocks(terms.tri, PARAMS, 1.0, 0.0, jacobian=jacobian),
+               forces.bend_blocks(terms.bend, PARAMS, 1.0, 0.0, jacobian=jacobian))
+    Ku = np.asarray(forces.stiffness_product(model, terms, PARAMS, jnp.asarray(u), jacobian=jacobian))
+    np.testing.assert_allclose(Ku.ravel(), K @ u.ravel(), rtol=1e-10, atol=1e-10 * np.abs(K @ u.ravel()).max())
+
+
+def test_projected_jacobian_is_positive_semidefinite_under_compression():
+    # A 25 %-compressed, sheared, folded sheet: the exact −∂f/∂x has negative eigenvalues,
+    # the projected one none, and both agree on the Gauss–Newton part in tension.
+    mesh, x = perturbed_grid(4, 4, scale=0.2)
+    model = cj.make_model(mesh, gravity=(0.0, 0.0, 0.0))
+    uv = np.asarray(mesh.uv)
+    x = np.stack([0.75 * uv[:, 0] + 0.1 * uv[:, 1], 0.8 * uv[:, 1],
+                  0.08 * np.sin(9 * uv[:, 0]) + 0.05 * np.cos(7 * uv[:, 1])], axis=1)
+    p = _no_damping(PARAMS)
+    terms = forces.element_terms(model, p, jnp.asarray(x), jnp.zeros_like(x))
+    eig = {}
+    for jac in ("exact", "projected"):
+        K = _dense(model, forces.triangle_blocks(terms.tri, p, 1.0, 0.0, jacobian=jac),
+                   forces.bend_blocks(terms.bend, p, 1.0, 0.0, jacobian=jac))
+        np.testing.assert_allclose(K, K.T, atol=1e-9 * np.abs(K).max())
+        eig[jac] = np.linalg.eigvalsh(K)
+    scale = eig["exact"].max()
+    assert eig["exact"].min() < -1e-3 * scale
+    assert eig["projected"].min() > -1e-10 * scale
+
+
+def test_projected_jacobian_keeps_exact_stretch_blocks_in_pure_tension():
+    # Uniform 5 % stretch, flat, no shear: the dropped terms all vanish (C_s = 0, θ = 0,
+    # C ≥ 0), so the projected and exact matrices coincide.
+    mesh = cj.grid_mesh(3, 3, 0.3, 0.3)
+    model = cj.make_model(mesh, gravity=(0.0, 0.0, 0.0))
+    uv = np.asarray(mesh.uv)
+    x = np.stack([1.05 * uv[:, 0], 1.05 * uv[:, 1], np.zeros(len(uv))], axis=1)
+    terms = forces.element_terms(model, PARAMS, jnp.asarray(x), jnp.zeros_like(x))
+    K = {jac: _dense(model, forces.triangle_blocks(terms.tri, PARAMS, 1.0, 0.0, jacobian=jac),
+                     forces.bend_blocks(terms.bend, PARAMS, 1.0, 0.0, jacobian=jac))
+         for jac in ("exact", "projected")}
+    np.testing.assert_allclose(K["projected"], K["exact"], atol=1e-12 * np.abs(K["exact"]).max())
+
+
+def test_unknown_jacobian_is_rejected_by_name():
+    with pytest.raises(ValueError, match="jacobian"):
+        cj.SolverConfig(jacobian="gauss-newton")

@@ -1,8 +1,11 @@
 """Reverse- and forward-mode gradients of a 20-step rollout against finite differences."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import clothjax as cj
 from clothjax.params import PARAM_FIELDS
@@ -16,21 +19,29 @@ P0 = cj.ClothParams(k_stretch=50.0, k_shear=5.0, k_bend=1e-3, d_stretch=5.0, d_s
 TARGET = np.asarray(MESH.x_rest) + np.array([0.0, 0.0, -0.05])
 
 
-def loss(params, x0):
+def loss(params, x0, solver=SOLVER):
     out = cj.simulate(MODEL, params, cj.initial_state(MODEL, x=x0), dt=5e-3, n_frames=4,
-                      substeps=5, solver=SOLVER)
+                      substeps=5, solver=solver)
     return jnp.sum((out.x - TARGET) ** 2) + jnp.sum(out.v[-1] ** 2)
 
 
-def test_reverse_forward_and_finite_difference_gradients_agree():
+@pytest.mark.parametrize("jacobian", ["exact", "projected"])
+def test_reverse_forward_and_finite_difference_gradients_agree(jacobian):
     x0 = jnp.asarray(MESH.x_rest)
-    g_rev = jax.grad(loss)(P0, x0)
-    g_fwd = jax.jacfwd(loss)(P0, x0)
-    f = jax.jit(loss)
+    if jacobian == "projected":
+        # The projected matrix clamps C to max(C, 0): the rollout is piecewise smooth, with
+        # kinks where a stretch condition crosses 0. Start 2 % stretched, off the kink
+        # (at rest every C is exactly 0), so central differences are meaningful.
+        x0 = x0 * jnp.array([1.02, 1.02, 1.0])
+    solver = dataclasses.replace(SOLVER, jacobian=jacobian)
+    g_rev = jax.grad(loss)(P0, x0, solver)
+    g_fwd = jax.jacfwd(loss)(P0, x0, solver)
+    f = jax.jit(loss, static_argnums=2)
     for name in PARAM_FIELDS:
         p = float(getattr(P0, name))
         eps = 1e-5 * max(abs(p), 1e-3)
-        fd = (f(P0.replace(**{name: p + eps}), x0) - f(P0.replace(**{name: p - eps}), x0)) / (2 * eps)
+        fd = (f(P0.replace(**{name: p + eps}), x0, solver)
+              - f(P0.replace(**{name: p - eps}), x0, solver)) / (2 * eps)
         r, fw = float(getattr(g_rev, name)), float(getattr(g_fwd, name))
         scale = max(abs(float(fd)), 1e-8)
         assert abs(r - float(fd)) <= 1e-4 * scale + 1e-9, (name, r, float(fd))

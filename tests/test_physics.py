@@ -12,7 +12,7 @@ CATENARY_PARAMS = cj.ClothParams(k_stretch=2e4, k_shear=100.0, k_bend=1e-9, d_st
                                  d_bend=0.0, k_drag=2.0)
 
 
-def _hang(x0_fn, throw=True):
+def _hang(x0_fn, throw=True, jacobian="exact"):
     L, D, W, nx, ny = 1.0, 0.7, 0.1, 24, 2
     mesh = cj.grid_mesh(nx, ny, L, W)
     u = np.asarray(mesh.uv)[:, 0]
@@ -20,7 +20,7 @@ def _hang(x0_fn, throw=True):
     model = cj.make_model(mesh, pins=ends)
     x0 = x0_fn(np.asarray(mesh.uv), L, D)
     return cj.simulate(model, CATENARY_PARAMS, cj.initial_state(model, x=x0), dt=1e-2, n_frames=12,
-                       substeps=50, throw=throw)
+                       substeps=50, throw=throw, solver=cj.SolverConfig(jacobian=jacobian))
 
 
 def test_broken_down_solve_is_a_failure_not_silent():
@@ -32,6 +32,23 @@ def test_broken_down_solve_is_a_failure_not_silent():
     assert np.all(np.isfinite(np.asarray(out.x)))
     with pytest.raises(cj.SimulationError, match="step"):
         _hang(squash)
+
+
+def test_projected_jacobian_survives_the_compressed_stiff_start():
+    # The same start with the definiteness-projected Jacobian: every solve converges and
+    # the cloth settles to the catenary.
+    squash = lambda uv, L, D: np.stack([uv[:, 0] * D / L, uv[:, 1], -0.3334 * np.sin(np.pi * uv[:, 0] / L)], 1)
+    out = _hang(squash, jacobian="projected")
+    assert int(out.result) == cj.SUCCESS
+    assert bool(np.all(np.asarray(out.stats.cg_converged)))
+    assert float(jnp.max(jnp.abs(out.v[-1]))) < 1e-3, "did not settle"
+    sag = -float(jnp.min(out.x[-1, :, 2]))
+    assert sag == pytest.approx(_catenary_sag(1.0, 0.7), rel=0.02)
+
+
+def _catenary_sag(L, D):
+    a = brentq(lambda a: 2 * a * np.sinh(D / (2 * a)) - L, 1e-3, 100.0)
+    return a * (np.cosh(D / (2 * a)) - 1)
 
 
 def test_catenary_sag_within_two_percent():
@@ -48,8 +65,7 @@ def test_catenary_sag_within_two_percent():
                             d_bend=0.0, k_drag=2.0)
     out = cj.simulate(model, params, cj.initial_state(model, x=x0), dt=1e-2, n_frames=12, substeps=50)
     sag = -float(jnp.min(out.x[-1, :, 2]))
-    a = brentq(lambda a: 2 * a * np.sinh(D / (2 * a)) - L, 1e-3, 100.0)
-    expected = a * (np.cosh(D / (2 * a)) - 1)
+    expected = _catenary_sag(L, D)
     assert float(jnp.max(jnp.abs(out.v[-1]))) < 1e-3, "did not settle"
     assert abs(sag - expected) <= 0.02 * expected, (sag, expected)
 
