@@ -1,8 +1,10 @@
 """Shared helpers of the thesis chapter 3 experiments.
 
 * the tablecloth scene of thesis §3.2 (square cloth over a round table, floor plane);
-* :func:`run`: a rollout in fixed-size chunks (one compile per mesh / chunk size /
-  solver, whatever ``dt`` and the duration), with a tqdm bar and failure bookkeeping;
+* :data:`SOLVER`: the experiments' solver, backward Euler with the projected Jacobian, and
+  :data:`TIGHT_CG_TOL`, the MPCG tolerance with which failed runs are rechecked;
+* :func:`run`: a fixed-step rollout in fixed-size chunks (one compile per mesh / chunk
+  size / solver, whatever ``dt`` and the duration), with a tqdm bar and failure bookkeeping;
 * :func:`drape_difference`: RMS distance of corresponding (u, v) points of two grid drapes;
 * per-triangle energy densities, figure helpers, argument parsing, atomic JSON.
 
@@ -99,9 +101,14 @@ STAT_KEYS = ("t", "e_stretch", "e_shear", "e_bend", "e_kinetic", "e_gravity", "c
 # A rollout whose kinetic plus elastic energy passes this (J) has diverged even if it stayed
 # finite: the cloths here weigh ≤ 0.2 kg and fall < 1 m, so they never hold more than ~2 J.
 BLOWUP_J = 1e3
-# A step whose MPCG solve ended above this relative residual (10× the Table 3.1 tolerance)
-# is rejected by adaptive runs: at 66 × 66, h = 5 ms, such a solve precedes a blow-up.
-RESIDUAL_REJECT = 0.1
+# The experiments' implicit solve: the projected (positive-semidefinite) Jacobian keeps the
+# system SPD for compressed or stiff cloth, where the exact Baraff–Witkin Jacobian goes
+# indefinite and MPCG breaks down (see clothjax/forces.py and results/tablecloth/).
+SOLVER = cj.SolverConfig(jacobian="projected")
+# A ten times tighter MPCG tolerance than Table 3.1's 0.01. The loosely converged solves at
+# 0.01 leave energy in the swing (results/tablecloth/); runs that fail or do not settle at
+# 0.01 are rerun with this one to tell the cloth's behaviour from the solves' error.
+TIGHT_CG_TOL = 1e-3
 
 
 @dataclass
@@ -112,9 +119,11 @@ class Run:
     stats: per-step arrays (S,) of :data:`STAT_KEYS` plus ``dt`` (s, each step's size);
     energies in J at the start of each step.
     ok: no failure. failed_t: time (s) of the first bad step or None. failed_term: the
-    force term that became non-finite, ``"linear solve"``, or ``"diverged"`` (finite but
-    kinetic + elastic energy > :data:`BLOWUP_J`). halved_chunks: chunks redone with smaller steps
-    (adaptive runs only). wall_s: wall-clock seconds (compilation included).
+    force term that became non-finite, ``"linear solve"`` (the MPCG solve broke down:
+    relative residual above 1, or a non-finite result) or ``"diverged"`` (finite but
+    kinetic + elastic energy > :data:`BLOWUP_J`). wall_s: wall-clock seconds (compilation
+    included). dt: the fixed step (s). integrator, jacobian: the solver's. failed_cg: the
+    failing step's MPCG ``cg_residual`` (relative) and ``cg_iterations``, or None.
     """
 
     frame_t: np.ndarray
@@ -125,21 +134,38 @@ class Run:
     failed_term: str | None
     wall_s: float
     dt: float
-    halved_chunks: int = 0
+    integrator: str
+    jacobian: str
+    failed_cg: dict | None = None
 
     @property
     def final(self) -> np.ndarray:
         return self.frames[-1]
 
     def summary(self) -> dict:
-        """JSON-ready numbers: success, failure, CG statistics, wall time."""
+        """JSON-ready numbers: success, failure, solver, CG statistics, wall time."""
         conv = self.stats["cg_converged"].astype(bool)
         return {"ok": self.ok, "failed_t": self.failed_t, "failed_term": self.failed_term,
-                "n_steps": int(conv.size), "dt": self.dt, "halved_chunks": self.halved_chunks,
+                "n_steps": int(conv.size), "dt": self.dt, "integrator": self.integrator,
+                "jacobian": self.jacobian, "failed_step_cg": self.failed_cg,
                 "cg_nonconverged_steps": int((~conv).sum()),
+                "cg_residual_max": float(self.stats["cg_residual"].max()) if conv.size else None,
                 "cg_iterations_mean": float(self.stats["cg_iterations"].mean()) if conv.size else 0.0,
                 "cg_iterations_max": int(self.stats["cg_iterations"].max()) if conv.size else 0,
                 "wall_s": round(self.wall_s, 2)}
+
+
+def failure(summary: dict) -> str:
+    """How a run failed, for observations.md: ``summary`` is :meth:`Run.summary`'s dict."""
+    if summary["ok"]:
+        return "completed"
+    t, term, cg = fmt(summary["failed_t"]), summary["failed_term"], summary["failed_step_cg"] or {}
+    if term == "linear solve":
+        return (f"MPCG broke down at t = {t} s (relative residual {fmt(cg.get('cg_residual'))} after "
+                f"{cg.get('cg_iterations')} iterations, above 1: the system was not positive definite)")
+    if term == "diverged":
+        return f"diverged at t = {t} s (finite, but kinetic + elastic energy past {BLOWUP_J:g} J)"
+    return f"the {term} force became non-finite at t = {t} s"
 
 
 def _chunk(sc, params, state, dt, chunk, solver):
@@ -163,53 +189,33 @@ def _chunk(sc, params, state, dt, chunk, solver):
     return out.final_state, st, fail
 
 
-def _advance(sc, params, state, dt, chunk, solver, halvings):
-    """Advance ``chunk·dt`` seconds. If (when ``halvings`` > 0) the chunk fails, or any of
-    its MPCG solves stops at a relative residual above :data:`RESIDUAL_REJECT`, redo it as
-    two chunks of dt/2, recursively.
-
-    Returns (state, [stats dicts], failure or None, number of halved chunks)."""
-    new, st, fail = _chunk(sc, params, state, dt, chunk, solver)
-    bad = fail is not None or not np.all(st["cg_residual"] <= RESIDUAL_REJECT)
-    if bad and halvings > 0:
-        s1, l1, f1, h1 = _advance(sc, params, state, dt / 2, chunk, solver, halvings - 1)
-        if f1 is not None:
-            return s1, l1, f1, h1 + 1
-        s2, l2, f2, h2 = _advance(sc, params, s1, dt / 2, chunk, solver, halvings - 1)
-        return s2, l1 + l2, f2, h1 + h2 + 1
-    if fail is not None:
-        st = {k: v[:fail[0]] for k, v in st.items()}  # keep only the steps before the failure
-        return state, [st], (float(state.t) + fail[0] * dt, fail[1]), 0
-    return new, [st], None, 0
-
-
 def run(sc: Scene, params: cj.ClothParams, *, dt: float, duration: float, chunk: int = 10,
-        solver: cj.SolverConfig = cj.SolverConfig(), desc: str = "simulate",
-        x0=None, halvings: int = 3) -> Run:
-    """Simulate ``duration`` seconds with steps of ``dt``, ``chunk`` steps per compiled call.
+        solver: cj.SolverConfig = SOLVER, desc: str = "simulate", x0=None) -> Run:
+    """Simulate ``duration`` seconds with fixed steps of ``dt``, ``chunk`` steps per compiled call.
 
     The compiled rollout depends on the mesh, ``chunk`` and ``solver`` only, so runs that
     differ in ``dt``, ``duration`` or ``params`` share one compilation. A frame is kept
-    after every chunk of ``chunk·dt`` seconds. With ``halvings`` > 0 a chunk whose MPCG
-    solve ends far from converged (or that fails) is redone with half steps, up to
-    ``halvings`` times — the step rejection of the thesis's adaptive stepping, used only
-    where fixed steps break down; ``halvings=0`` keeps h fixed. Stops at the first failure
-    that remains (recorded in the :class:`Run`, not raised).
+    after every chunk of ``chunk·dt`` seconds. Stops at the first failure (recorded in the
+    :class:`Run`, not raised); the stats then end at the last good step.
     """
     if dt <= 0 or duration <= 0:
         raise ValueError(f"run: dt and duration must be positive seconds, got {dt}, {duration}")
     n_chunks = max(1, int(round(duration / dt / chunk)))
     state = cj.initial_state(sc.model, x=sc.x0 if x0 is None else x0)
     frames, frame_t = [np.asarray(state.x)], [0.0]
-    stats, fail, halved = [], None, 0
+    stats, fail, failed_cg = [], None, None
     t0 = time.perf_counter()
     bar = tqdm(range(n_chunks), desc=desc, leave=False, mininterval=2.0)
     for _ in bar:
-        state, st, fail, h = _advance(sc, params, state, dt, chunk, solver, halvings)
-        stats += st
-        halved += h
+        new, st, fail = _chunk(sc, params, state, dt, chunk, solver)
         if fail is not None:
+            failed_cg = {"cg_residual": float(st["cg_residual"][fail[0]]),
+                         "cg_iterations": int(st["cg_iterations"][fail[0]])}
+            stats.append({k: v[:fail[0]] for k, v in st.items()})  # the steps before the failure
+            fail = (float(state.t) + fail[0] * dt, fail[1])
             break
+        stats.append(st)
+        state = new
         frames.append(np.asarray(state.x))
         frame_t.append(float(state.t))
     bar.close()
@@ -217,7 +223,8 @@ def run(sc: Scene, params: cj.ClothParams, *, dt: float, duration: float, chunk:
     st = {k: np.concatenate([s[k] for s in stats]) for k in STAT_KEYS + ("dt",)}
     return Run(frame_t=np.array(frame_t), frames=np.stack(frames), stats=st, ok=fail is None,
                failed_t=None if fail is None else fail[0], failed_term=None if fail is None else fail[1],
-               wall_s=wall, dt=float(dt), halved_chunks=halved)
+               wall_s=wall, dt=float(dt), integrator=solver.integrator, jacobian=solver.jacobian,
+               failed_cg=failed_cg)
 
 
 # ----------------------------------------------------------------------------- measures
@@ -342,18 +349,23 @@ def montage(path, images: list, labels: list, *, cols: int | None = None, title:
 
 
 def plot_sweep(path, runs: dict, *, title: str, keys=("stretch", "shear", "bend", "kinetic")):
-    """One panel per energy, one line per run: runs maps a label to a :class:`Run`."""
+    """One panel per energy, one line per run: runs maps a label to a :class:`Run`. Log
+    panels start three decades below the smallest run's peak (the flat start is ~0 J)."""
     fig, axes = plt.subplots(1, len(keys), figsize=(4.0 * len(keys), 3.4))
     cmap = plt.get_cmap("viridis")
+    peaks = {k: [] for k in keys}
     for c, (lab, r) in enumerate(runs.items()):
         e = energy_series(r)
         for ax, k in zip(axes, keys):
             y = np.asarray(e[k])
             if y.size and np.all(y > 0):
                 ax.semilogy(r.stats["t"], y, color=cmap(c / max(1, len(runs) - 1)), lw=1.2, label=lab)
+                peaks[k].append(y.max())
             elif y.size:
                 ax.plot(r.stats["t"], y, color=cmap(c / max(1, len(runs) - 1)), lw=1.2, label=lab)
     for ax, k in zip(axes, keys):
+        if ax.get_yscale() == "log" and peaks[k]:
+            ax.set_ylim(bottom=1e-3 * min(peaks[k]))
         ax.set_title(f"{k} energy")
         ax.set_xlabel("time (s)")
         ax.grid(True, which="both", alpha=0.3)

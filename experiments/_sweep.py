@@ -2,10 +2,14 @@
 
 Every value of every swept parameter is one run on the same mesh, chunk size and solver,
 so the whole sweep shares one compilation (``params`` are traced). The Table 3.1 run is
-the baseline; each run's final drape is compared with the baseline's.
+the baseline; each run's final drape is compared with the baseline's. Runs that fail or do
+not settle are rerun with the tighter MPCG tolerance ``_common.TIGHT_CG_TOL``, to tell the
+cloth's behaviour from the solves' error.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -17,7 +21,9 @@ def run_sweep(sweeps: dict, cfg: dict, out, *, title: str) -> dict:
     """Run and plot a sweep.
 
     sweeps: parameter name → list of values (the Table 3.1 value is run once, as baseline).
-    cfg: ``n`` (patches per side), ``dt`` (s), ``duration`` (s).
+    cfg: ``n`` (patches per side), ``dt`` (s), ``duration`` (s); every run uses fixed steps
+    and ``_common.SOLVER``; a failed or unsettled run's rerun at ``TIGHT_CG_TOL`` is stored
+    under its ``"tight_tolerance_rerun"``.
     Writes per parameter montages ``<param>_drapes.png`` (final drape, RGB energy), ``<param>_mid.png``
     (energy at mid-swing of the baseline) and ``<param>_energies.png``; returns the numbers.
     """
@@ -51,6 +57,12 @@ def run_sweep(sweeps: dict, cfg: dict, out, *, title: str) -> dict:
                   title=f"{title}: energy at t = {t_mid:.2f} s ({name})", remove=True)
         C.plot_sweep(out / f"{name}_energies.png", {f"{v:g}": runs[v] for v in values},
                      title=f"energies vs {name}")
+    tight = dataclasses.replace(C.SOLVER, cg_tol=C.TIGHT_CG_TOL)
+    for name, k in _failed(res) + _unsettled(res):
+        p = res["sweeps"][name][k]
+        r = C.run(sc, base.replace(**{name: p["value"]}), dt=cfg["dt"], duration=cfg["duration"],
+                  solver=tight, desc=f"{name}={k}, tight tolerance")
+        p["tight_tolerance_rerun"] = _numbers(sc, r, baseline)
     return res
 
 
@@ -70,29 +82,62 @@ def table(sweep: dict, name: str) -> str:
     for k, p in sweep.items():
         ef = p["energy_final"] or {}
         rows.append(f"| {k} | {p['run']['ok']} | {f3(p['run']['failed_t'])} | {p['run']['failed_term'] or ''} | "
-                    f"{p['run']['cg_nonconverged_steps']} | {p['run']['halved_chunks']} | "
+                    f"{p['run']['cg_nonconverged_steps']} | {f3(p['run']['cg_iterations_mean'])} | "
                     f"{f3(ef.get('stretch'))} | {f3(ef.get('shear'))} | {f3(ef.get('kinetic'))} | "
                     f"{f3(ef.get('bend'))} | {f3(p['ke_peak'])} | {f3(p['corner_overshoot'])} | "
                     f"{f3(p['drape_difference_vs_baseline_m'])} |")
-    return (f"| {name} | ok | failed at (s) | failed term | CG non-conv. steps | halved chunks | "
+    return (f"| {name} | ok | failed at (s) | failed term | CG non-conv. steps | CG it./step | "
             "final stretch (J) | final shear (J) | final KE (J) | final bend (J) | KE peak (J) | "
             "corner overshoot (m) | drape diff. vs Table 3.1 (m) |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
-def unsettled(res: dict, factor: float = 10.0) -> list:
+def _failed(res: dict) -> list:
+    return [(name, k) for name, sw in res["sweeps"].items() for k, p in sw.items() if not p["run"]["ok"]]
+
+
+def _unsettled(res: dict, factor: float = 10.0) -> list:
+    b = res["baseline"]["energy_final"]
+    return [(name, k) for name, sw in res["sweeps"].items() for k, p in sw.items()
+            if p["run"]["ok"] and p["energy_final"] and (p["energy_final"]["kinetic"] > factor * b["kinetic"]
+                                                         or p["energy_final"]["stretch"] > factor * b["stretch"])]
+
+
+def failures(res: dict) -> list:
+    """The runs that failed, each as ``"<param> = <value>: <how>"``."""
+    return [f"{name} = {k}: {C.failure(res['sweeps'][name][k]['run'])}" for name, k in _failed(res)]
+
+
+def unsettled(res: dict) -> list:
     """Runs that completed but did not settle: final kinetic or stretch energy more than
-    ``factor`` × the Table 3.1 run's (spurious energy in the drape). Returns labels."""
+    10 × the Table 3.1 run's (spurious energy in the drape). Returns labels."""
     b = res["baseline"]["energy_final"]
     out = []
+    for name, k in _unsettled(res):
+        e = res["sweeps"][name][k]["energy_final"]
+        out.append(f"{name} = {k} (final KE {C.fmt(e['kinetic'])} J, stretch {C.fmt(e['stretch'])} J "
+                   f"vs {C.fmt(b['kinetic'])} J, {C.fmt(b['stretch'])} J)")
+    return out
+
+
+def reruns(res: dict) -> str:
+    """Markdown lines on the tight-tolerance reruns of the failed and unsettled runs."""
+    lines = []
     for name, sw in res["sweeps"].items():
         for k, p in sw.items():
-            e = p["energy_final"]
-            if p["run"]["ok"] and e and (e["kinetic"] > factor * b["kinetic"] or e["stretch"] > factor * b["stretch"]):
-                out.append(f"{name} = {k} (final KE {C.fmt(e['kinetic'])} J, stretch {C.fmt(e['stretch'])} J "
-                           f"vs {C.fmt(b['kinetic'])} J, {C.fmt(b['stretch'])} J; {p['run']['halved_chunks']} "
-                           "chunks halved)")
-    return out
+            q = p.get("tight_tolerance_rerun")
+            if q is None:
+                continue
+            e = q["energy_final"] or {}
+            lines.append(f"* {name} = {k}: {C.failure(q['run'])}; final KE {C.fmt(e.get('kinetic'))} J, "
+                         f"stretch {C.fmt(e.get('stretch'))} J, shear {C.fmt(e.get('shear'))} J; KE peak "
+                         f"{C.fmt(q['ke_peak'])} J; drape diff. vs Table 3.1 "
+                         f"{C.fmt(q['drape_difference_vs_baseline_m'])} m; {C.fmt(q['run']['cg_iterations_mean'])} "
+                         "CG iterations per step.")
+    if not lines:
+        return ""
+    return (f"**The failed and unsettled runs again, with MPCG tolerance {C.TIGHT_CG_TOL:g}** instead of Table 3.1's 0.01 "
+            "(`tight_tolerance_rerun`; the baseline stays at 0.01):\n\n" + "\n".join(lines) + "\n")
 
 
 def caveat(res: dict) -> str:

@@ -231,8 +231,9 @@ def observations(r: dict) -> str:
 
 Peirce (1930) / ASTM D1388: c = l·(cos(θ/2)/(8 tan θ))^(1/3), G = w c³, w = density·g =
 {f3(r['density'] * r['g'])} N/m². Strip clamped on its first two vertex columns, square patches
-(width = length/6), backward Euler h = {r['config']['dt'] * 1000:g} ms for {r['config']['duration']:g} s
-(quasi-static: the last column shows how much θ still moved over the last five frames).
+(width = length/6), backward Euler with the {r['rows'][0]['run']['jacobian']} Jacobian,
+h = {r['config']['dt'] * 1000:g} ms for {r['config']['duration']:g} s (quasi-static: the last column
+shows how much θ still moved over the last five frames).
 
 | mesh | k_bend (J) | overhang (cm) | θ (°) | Δθ last frames (°) | c Peirce (cm) | G (N·m) | k_b/G | k_b/G (exact elastica) |
 |---|---|---|---|---|---|---|---|---|

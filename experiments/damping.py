@@ -6,7 +6,8 @@
 # ``throw=False``: where a run fails we record the step, time and force term that became
 # non-finite, and for every run the number of steps whose MPCG solve hit its iteration cap.
 #
-# 33 × 33 patches (not 66 × 66) and 2 s per run, so ten runs fit the ten-minute budget.
+# 66 × 66 patches as in the thesis, strictly fixed h = 5 ms, 2 s per run (ten runs fit the
+# ten-minute budget), backward Euler with the projected Jacobian (``_common.SOLVER``).
 #
 # Run: `python -m experiments.damping [--quick] [--out DIR]`.
 
@@ -15,12 +16,12 @@ from __future__ import annotations
 
 import clothjax as cj
 from experiments import _common as C
-from experiments._sweep import caveat, run_sweep, table, unsettled
+from experiments._sweep import caveat, failures, reruns, run_sweep, table, unsettled
 
 STUDY = "damping"
 T = cj.TABLE_3_1
 SWEEPS = {k: [f * T[k] for f in (0.01, 0.1, 1.0, 10.0)] for k in ("d_stretch", "d_shear", "d_bend")}
-FULL = {"n": 33, "dt": 5e-3, "duration": 2.0}
+FULL = {"n": 66, "dt": 5e-3, "duration": 2.0}
 QUICK = {"n": 6, "dt": 5e-3, "duration": 0.2}
 
 
@@ -37,29 +38,31 @@ def main(argv=None) -> dict:
 # %%
 def observations(r: dict) -> str:
     f3, s = C.fmt, r["sweeps"]
-    fails = [f"{name} = {k} (t = {f3(p['run']['failed_t'])} s, {p['run']['failed_term']} term)"
-             for name, sw in s.items() for k, p in sw.items() if not p["run"]["ok"]]
     ncg = {f"{name}={k}": p["run"]["cg_nonconverged_steps"] for name, sw in s.items() for k, p in sw.items()}
     b = list(s["d_bend"].values())
     bad = unsettled(r)
     low_st = "; ".join(f"d_st = {k}: ok = {p['run']['ok']}" for k, p in s["d_stretch"].items()
                        if p["value"] <= 2)
+    sh_diff = ", ".join(f"{f3(p['drape_difference_vs_baseline_m'])} m (d_sh = {k})"
+                        for k, p in s["d_shear"].items() if p["run"]["ok"])
+    sh_ke = ", ".join(f"{f3(p['ke_peak'])} J (d_sh = {k})" for k, p in s["d_shear"].items() if p["run"]["ok"])
     st_diff = ", ".join(f"{f3(p['drape_difference_vs_baseline_m'])} m (d_st = {k})"
                         for k, p in s["d_stretch"].items() if p["run"]["ok"])
-    halved = {f"{name}={k}": p["run"]["halved_chunks"] for name, sw in s.items() for k, p in sw.items()}
     return f"""# Damping — observations
 
-33 × 33 patches, h = 5 ms, {f3(r['config']['duration'])} s per run; each constant at 0.01×,
-0.1×, 1× and 10× Table 3.1.
+{r['config']['n']} × {r['config']['n']} patches, strictly fixed h = {f3(1000 * r['config']['dt'])} ms,
+{f3(r['config']['duration'])} s per run (shorter than `tablecloth`'s 3 s, to fit the ten-minute
+budget), backward Euler with the projected Jacobian; each constant
+at 0.01×, 0.1×, 1× and 10× Table 3.1.
 
-**Failures:** {'; '.join(fails) if fails else 'none — every run completed'}.
-CG steps at the iteration cap per run: {ncg}. 10-step chunks redone with halved steps (where
-an MPCG solve ended far from converged): {halved}.
+**Failures:** {'; '.join(failures(r)) or 'none — every run completed'}.
+CG steps at the iteration cap per run: {ncg}.
 
 **Runs that completed but did not settle** (final kinetic or stretch energy > 10× the Table
 3.1 run's): {'; '.join(bad) if bad else 'none'}. For a failed run the "final" columns are
 its last steps before the failure (already diverging).
 
+{reruns(r)}
 {caveat(r)}
 
 ## Stretch damping (Fig. 3.7)
@@ -80,6 +83,8 @@ behaviour. The cloth's final drape and motion were unaffected by changes to this
 **Ours:**
 
 {table(s['d_shear'], 'd_shear')}
+* Completed runs: drape differences from Table 3.1 {sh_diff}; KE peaks {sh_ke}.
+
 ## Bend damping (Fig. 3.9)
 **Thesis:** "The bend damping constant had a very visible effect on the cloth's movement.
 … the bend energy was quite different as the constant was changed … The final drape

@@ -7,7 +7,8 @@
 # stretch/shear energies scale with a², so refining the mesh weakens them relative to
 # bending and gravity and the drape changes; with √a it should not. Measure: the RMS drape
 # difference (corresponding (u, v) points) of each run from the 66 × 66 run of the same
-# scaling, and the stretch of the final drape.
+# scaling, and the stretch of the final drape. Strictly fixed h = 5 ms for 3 s, backward
+# Euler with the projected Jacobian (``_common.SOLVER``).
 #
 # Run: `python -m experiments.scale_invariance [--quick] [--out DIR]`.
 
@@ -20,7 +21,7 @@ import clothjax as cj
 from experiments import _common as C
 
 STUDY = "scale_invariance"
-FULL = {"ns": [16, 33, 66], "dt": 5e-3, "duration": 1.5, "scalings": ["baraff_witkin", "sqrt"]}
+FULL = {"ns": [16, 33, 66], "dt": 5e-3, "duration": 3.0, "scalings": ["baraff_witkin", "sqrt"]}
 QUICK = {"ns": [4, 6], "dt": 5e-3, "duration": 0.2, "scalings": ["baraff_witkin", "sqrt"]}
 
 
@@ -72,6 +73,11 @@ def observations(r: dict) -> str:
         for sc, per in r["runs"].items() for n, p in ((n, per[str(n)]) for n in ns))
     bw, sq = r["runs"]["baraff_witkin"], r["runs"]["sqrt"]
     n0 = str(ns[0])
+    fails = [f"{sc} {n} × {n} ({C.failure(p['run'])})" for sc, per in r["runs"].items()
+             for n, p in per.items() if not p["run"]["ok"]]
+    failed = (f"Failed runs: {'; '.join(fails)}. A failed run's \"final\" drape is its last frame before "
+              "the failure, already far out of shape.\n" if fails else "Every run completed with fixed steps.\n")
+    zc = {sc: [per[str(n)]["corner_z_final"] for n in ns] for sc, per in r["runs"].items()}
     return f"""# Scale invariance — observations
 
 **Thesis (§3.1):** "Baraff and Witkin's parameters are not scale-invariant. If a mesh is
@@ -80,15 +86,14 @@ substantially … We recommend modifying Baraff and Witkin's condition functions
 proportional to the square root of the triangle area … This will make the cloth simulation
 parameters independent of mesh tessellation."
 
-**Ours** (Table 3.1 parameters for both scalings, h = 5 ms, {f3(r['config']['duration'])} s):
+**Ours** (Table 3.1 parameters for both scalings, strictly fixed h = 5 ms,
+{f3(r['config']['duration'])} s, backward Euler with the projected Jacobian):
 
 | scaling | patches | RMS drape diff. vs {r['finest']} (m) | mean edge strain | final corner height (m) | ok | failed at (s), term |
 |---|---|---|---|---|---|---|
 {rows}
 
-A failed run's "final" drape is its last frame before the failure ("diverged": finite but
-kinetic energy past 1e3 J), so its numbers describe a cloth already stretched far out of shape.
-
+{failed}
 * At {n0} × {n0} the drape differs from the {r['finest']} × {r['finest']} drape by
   {f3(bw[n0]['drape_difference_vs_finest_m'])} m with C ∝ a, and by
   {f3(sq[n0]['drape_difference_vs_finest_m'])} m with C ∝ √a.
@@ -96,6 +101,9 @@ kinetic energy past 1e3 J), so its numbers describe a cloth already stretched fa
   {f3(bw[str(r['finest'])]['mean_edge_strain'])} ({r['finest']}²): the same constants give a
   stretchier cloth on a finer mesh. With √a it goes from {f3(sq[n0]['mean_edge_strain'])} to
   {f3(sq[str(r['finest'])]['mean_edge_strain'])}.
+* Final mean corner height (the floor is at z = 0): with C ∝ a
+  {f3(min(zc['baraff_witkin']))}–{f3(max(zc['baraff_witkin']))} m, with C ∝ √a
+  {f3(min(zc['sqrt']))}–{f3(max(zc['sqrt']))} m over the {len(ns)} resolutions.
 """
 
 

@@ -2,25 +2,35 @@
 # # Tablecloth drape (thesis §3.2, Fig. 3.1)
 #
 # A square cloth of 66 × 66 patches (regular split into triangles) dropped over a round
-# table with the Table 3.1 parameters and h = 5 ms. Dimensions (ours; the thesis gives
-# none): 1.4 m cloth, table radius 0.45 m, top at 0.75 m, cloth starting 2 cm above it,
-# floor plane at z = 0. The edges overhang by 0.25 m and the corners by 0.54 m, so they
-# hang free and swing. We record the drape at mid-swing (the kinetic-energy peak) and at
-# rest, the RGB log-energy map (stretch, shear, bend → R, G, B as in Fig. 3.1) and the
-# stretch, shear and bend energies against time.
+# table with the Table 3.1 parameters and strictly fixed steps h = 5 ms. Dimensions (ours;
+# the thesis gives none): 1.4 m cloth, table radius 0.45 m, top at 0.75 m, cloth starting
+# 2 cm above it, floor plane at z = 0. The edges overhang by 0.25 m and the corners by
+# 0.54 m, so they hang free and swing. We record the drape at mid-swing (the
+# kinetic-energy peak) and at rest, the RGB log-energy map (stretch, shear, bend → R, G, B
+# as in Fig. 3.1) and the stretch, shear and bend energies against time.
+#
+# The implicit solve uses the projected (SPD) Jacobian, as every study does
+# (``_common.SOLVER``). A short second run with Baraff–Witkin's exact Jacobian, otherwise
+# identical, documents why: compressed cloth makes that system indefinite and MPCG breaks down.
+# A third run, with a ten times tighter MPCG tolerance than Table 3.1's 0.01, shows how much
+# the tolerance itself changes the swing.
 #
 # Run: `python -m experiments.tablecloth [--quick] [--out DIR]`.
 
 # %%
 from __future__ import annotations
 
+import dataclasses
+
 import clothjax as cj
 from clothjax import viz
 from experiments import _common as C
 
 STUDY = "tablecloth"
-FULL = {"n": 66, "dt": 5e-3, "duration": 3.0, "fixed_duration": 0.5}
-QUICK = {"n": 6, "dt": 5e-3, "duration": 0.2, "fixed_duration": 0.1}
+FULL = {"n": 66, "dt": 5e-3, "duration": 3.0, "exact_duration": 0.5, "tight_cg_tol": C.TIGHT_CG_TOL}
+# Quick: the tight-tolerance run keeps Table 3.1's tolerance, sharing the main run's compilation.
+QUICK = {"n": 6, "dt": 5e-3, "duration": 0.2, "exact_duration": 0.1, "tight_cg_tol": 1e-2}
+EXACT = dataclasses.replace(C.SOLVER, jacobian="exact")
 
 
 # %%
@@ -31,8 +41,10 @@ def main(argv=None) -> dict:
     params = cj.ClothParams()
     sc = C.tablecloth(cfg["n"])
     r = C.run(sc, params, dt=cfg["dt"], duration=cfg["duration"], desc=f"tablecloth {cfg['n']}")
-    # The same drape with strictly fixed steps (no step rejection), over its first moments.
-    fixed = C.run(sc, params, dt=cfg["dt"], duration=cfg["fixed_duration"], halvings=0, desc="fixed h")
+    # The same drape with the exact Baraff–Witkin Jacobian, over its first moments.
+    ex = C.run(sc, params, dt=cfg["dt"], duration=cfg["exact_duration"], solver=EXACT, desc="exact Jacobian")
+    tight = C.run(sc, params, dt=cfg["dt"], duration=cfg["duration"],
+                  solver=dataclasses.replace(C.SOLVER, cg_tol=cfg["tight_cg_tol"]), desc="tight MPCG tolerance")
 
     # %% figures
     t_mid = C.mid_swing_time(r)
@@ -48,50 +60,75 @@ def main(argv=None) -> dict:
                       title="tablecloth: energies (Table 3.1, h = 5 ms)")
 
     # %% numbers
-    s = r.stats
-    last = s["t"] >= s["t"][-1] - 0.25
     res = {"config": {**cfg, "scene": C.SCENE.__dict__, "params": params.as_dict()},
            "run": r.summary(),
-           "fixed_step_run": {**fixed.summary(), "ke_max": float(fixed.stats["e_kinetic"].max()),
-                              "cg_residual_max": float(fixed.stats["cg_residual"].max())},
-           "t_mid_swing": t_mid, **C.kinetic_decay(r), **C.corner_swing(r, sc.n),
-           "energy_final": {k: float(v[-1]) for k, v in C.energy_series(r).items()},
+           "exact_jacobian_run": {**ex.summary(), "ke_max": float(ex.stats["e_kinetic"].max()),
+                                  "t_last_frame": float(ex.frame_t[-1]),
+                                  "drape_difference_vs_projected_at_last_frame_m": C.drape_difference(
+                                      ex.final, sc.n, C.frame_at(r, ex.frame_t[-1]), sc.n)},
+           "tight_tolerance_run": {**tight.summary(), **swing(tight, sc.n),
+                                   "drape_difference_vs_main_m": C.drape_difference(tight.final, sc.n, r.final, sc.n)},
+           "t_mid_swing": t_mid, **swing(r, sc.n),
            "energy_peak": {k: float(v.max()) for k, v in C.energy_series(r).items()},
-           "kinetic_last_0.25s_mean": float(s["e_kinetic"][last].mean()),
-           "contacts_final": int(s["n_contacts"][-1])}
+           "contacts_final": int(r.stats["n_contacts"][-1])}
     return C.finish(out, res, args, observations)
+
+
+def swing(r: C.Run, n: int) -> dict:
+    """The swing's kinetic-energy and corner measures, the final energies (J) and the mean
+    kinetic energy over the last 0.25 s (J)."""
+    last = r.stats["t"] >= r.stats["t"][-1] - 0.25
+    return {**C.kinetic_decay(r), **C.corner_swing(r, n),
+            "energy_final": {k: float(v[-1]) for k, v in C.energy_series(r).items()},
+            "kinetic_last_0.25s_mean": float(r.stats["e_kinetic"][last].mean())}
 
 
 # %%
 def observations(r: dict) -> str:
     f, p, f3 = r["energy_final"], r["energy_peak"], C.fmt
-    fx = r["fixed_step_run"]
+    run, ex, tt = r["run"], r["exact_jacobian_run"], r["tight_tolerance_run"]
     dom = max(("stretch", "shear", "bend"), key=lambda k: f[k])
+    exact = (f"it completed its {f3(r['config']['exact_duration'])} s in {ex['n_steps']} steps" if ex["ok"] else
+             f"it fails: {C.failure(ex)}, after {ex['n_steps']} good steps")
     return f"""# Tablecloth drape — observations
 
 **Thesis (§3.2):** "The setup involved the draping of a tablecloth over a circular table.
 The cloth was modelled as a square sheet of 66 × 66 square patches with a regular split
 into triangles." Fig. 3.1 encodes log stretch, shear and bend energy as R, G, B.
 
-**Ours** (66 × 66, Table 3.1, h = 5 ms, {f3(r['config']['duration'])} s, wall {f3(r['run']['wall_s'])} s):
+**Ours** (66 × 66, Table 3.1, strictly fixed h = 5 ms, {f3(r['config']['duration'])} s, backward
+Euler with the projected Jacobian, wall {f3(run['wall_s'])} s):
 
-* The run completed: ok = {r['run']['ok']}, {r['run']['cg_nonconverged_steps']} of
-  {r['run']['n_steps']} steps hit the CG iteration cap (mean {f3(r['run']['cg_iterations_mean'])} iterations).
-  With strictly fixed 5 ms steps (`fixed_step_run`, first {f3(r['config']['fixed_duration'])} s) the
-  drape fails: ok = {fx['ok']}, {fx['failed_term']} at t = {f3(fx['failed_t'])} s, after
-  {fx['cg_nonconverged_steps']} MPCG solve(s) stopped at the iteration cap (largest relative
-  residual {f3(fx['cg_residual_max'])}; "diverged" = finite but kinetic + elastic energy past
-  1e3 J).
-  `run` therefore redoes such 10-step chunks with halved steps, as the thesis's
-  adaptive stepping rejects steps: {r['run']['halved_chunks']} chunks were halved, hence
-  {r['run']['n_steps']} steps instead of {int(round(r['config']['duration'] / r['config']['dt']))}.
+* The run completed: ok = {run['ok']}, {run['n_steps']} steps of {f3(1000 * run['dt'])} ms,
+  {run['cg_nonconverged_steps']} MPCG solves at the iteration cap (mean
+  {f3(run['cg_iterations_mean'])}, max {run['cg_iterations_max']} iterations; largest relative
+  residual {f3(run['cg_residual_max'])}).
+* Why the projected Jacobian: the same drape with Baraff–Witkin's exact Jacobian
+  (`exact_jacobian_run`, first {f3(r['config']['exact_duration'])} s, same fixed 5 ms steps):
+  {exact} ({ex['cg_nonconverged_steps']} of them at the MPCG iteration cap, largest relative
+  residual {f3(ex['cg_residual_max'])}, mean {f3(ex['cg_iterations_mean'])} iterations). At its
+  last kept frame (t = {f3(ex['t_last_frame'])} s) it is within
+  {f3(ex['drape_difference_vs_projected_at_last_frame_m'])} m RMS of the projected run: the
+  forces are the same, only the linear solve's matrix differs, and the exact one is
+  indefinite under compression (`clothjax/forces.py`), which the projected one never is.
 * The corners fall and swing: kinetic energy peaks at {f3(r['ke_peak'])} J at
   t = {f3(r['t_ke_peak'])} s (our "mid-swing"); the mean corner height reaches a lowest
   {f3(r['corner_z_min'])} m and ends at {f3(r['corner_z_final'])} m (overshoot
   {f3(r['corner_overshoot'])} m, i.e. the corners swing past their rest height and back).
 * Settling: KE falls below 1 % of its peak at t = {f3(r['t_ke_below_1pct'])} s (n/a: not within
   the run); mean KE over the last 0.25 s is {f3(r['kinetic_last_0.25s_mean'])} J
-  ({f3(100 * r['kinetic_last_0.25s_mean'] / r['ke_peak'])} % of the peak): still swinging gently.
+  ({f3(100 * r['kinetic_last_0.25s_mean'] / r['ke_peak'])} % of the peak).
+* The MPCG tolerance matters: with ε = {r['config']['tight_cg_tol']:g} instead of Table 3.1's
+  0.01 (`tight_tolerance_run`, otherwise identical; ok = {tt['ok']}, {f3(tt['cg_iterations_mean'])}
+  instead of {f3(run['cg_iterations_mean'])} CG iterations per step, wall {f3(tt['wall_s'])} s) the KE
+  peak is {f3(tt['ke_peak'])} J instead of {f3(r['ke_peak'])} J, ∫KE dt {f3(tt['ke_integral'])} instead
+  of {f3(r['ke_integral'])} J·s, KE falls below 1 % of its peak at t = {f3(tt['t_ke_below_1pct'])} s
+  and averages {f3(tt['kinetic_last_0.25s_mean'])} J over the last 0.25 s (vs
+  {f3(r['kinetic_last_0.25s_mean'])} J); the final drapes differ by
+  {f3(tt['drape_difference_vs_main_m'])} m RMS. So
+  {f3(100 * (1 - tt['kinetic_last_0.25s_mean'] / r['kinetic_last_0.25s_mean']))} % of the main run's late
+  swing is gone with the tighter tolerance: it is energy the loosely converged solves leave in
+  the cloth, not the cloth model's.
 * Energies at the end (J): stretch {f3(f['stretch'])}, shear {f3(f['shear'])}, bend
   {f3(f['bend'])} (peaks {f3(p['stretch'])}, {f3(p['shear'])}, {f3(p['bend'])}): {dom}
   stores most of the elastic energy of the final drape; see `energy_map_rest.png` for where
