@@ -158,12 +158,11 @@ def _curvature(tf: TriangleFactors, jacobian):
 
 
 def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
-    """Element matrix (blocks ``[i][j]`` of ``(3, 3, *batch)``, see :func:`block_array`) k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
-    stretch, shear, their damping and drag (drag enters with ``d_weight``);
+    """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v), as nested lists ``[i][j]`` of
+    ``(3, 3, *batch)`` blocks, of stretch, shear, their damping and drag (drag enters with ``d_weight``);
     ``jacobian`` as in the module docstring."""
     _check_jacobian(jacobian)
     s = tf.s
-    eye = vec3.eye_like(tf.wu_hat)
     ku, kv, ks = _curvature(tf, jacobian)
 
     def stretch_matrix(w_hat, kc):
@@ -202,13 +201,6 @@ def _unstack2(a):
 def _stack33(E):
     """Nested lists ``E[a][b]`` of ``(*batch)`` arrays -> ``(3, 3, *batch)``."""
     return jnp.stack([jnp.stack(row) for row in E])
-
-
-def block_array(B) -> Array:
-    """Element blocks as nested lists ``B[i][j]`` of ``(3, 3, *batch)`` arrays (what
-    :func:`triangle_blocks` and :func:`bend_blocks` return) -> ``(m, 3, m, 3, *batch)``."""
-    m = len(B)
-    return jnp.stack([jnp.stack([B[i][j] for j in range(m)], axis=1) for i in range(m)])
 
 
 def bend_factors(X, *, hessian: bool = True) -> BendFactors:
@@ -253,8 +245,8 @@ def bend_factors(X, *, hessian: bool = True) -> BendFactors:
 
 
 def bend_blocks(bf: BendFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
-    """Element matrix (blocks ``[v][w]`` of ``(3, 3, *batch)``, see :func:`block_array`) k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
-    bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ (the θ∇²θ term is dropped
+    """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v), as nested lists ``[v][w]`` of
+    ``(3, 3, *batch)`` blocks, of bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ (the θ∇²θ term is dropped
     when ``jacobian="projected"``)."""
     _check_jacobian(jacobian)
     c_g = k_weight * params.k_bend + d_weight * params.d_bend
