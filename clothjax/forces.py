@@ -264,37 +264,52 @@ def bend_blocks(bf: BendFactors, params, k_weight, d_weight, *, jacobian: str = 
 
 def stiffness_product(model, terms: "ElementTerms", params, u, *, jacobian: str = "exact"):
     """(−∂f/∂x)·u ``(n_vert, 3)`` for a vertex field ``u (n_vert, 3)``, from the element
-    factors without forming the element matrices: the blocks of
-    :func:`triangle_blocks` / :func:`bend_blocks` (k_weight 1, d_weight 0) factor as
+    factors without forming the element matrices (:func:`element_product` with k_weight 1,
+    d_weight 0)."""
+    return element_product((model.tri_layout, model.bend_layout), terms.tri, terms.bend, params, u,
+                           k_weight=1.0, d_weight=0.0, jacobian=jacobian)
 
-        triangle: (−K u)_i = cu_i M_u ū_u + cv_i M_v ū_v + k_sh g_i (Σ_j g_j·u_j)
-                             + k_sh s C_s (cu_i ū_v + cv_i ū_u),   ū_u = Σ_j cu_j u_j, …
-        bend:     (−K u)_v = k_b [∇θ_v (∇θ·u) + θ Σ_w ∇²θ_vw u_w],
 
-    so the product costs O(m) per triangle instead of O(m²)."""
+def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *, k_weight, d_weight,
+                    jacobian: str = "exact"):
+    """Σ_e M_e u_e ``(n_vert, 3)`` with M_e the element matrices of :func:`triangle_blocks` and
+    :func:`bend_blocks` (k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v)), without forming them. The
+    blocks factor as
+
+        triangle: (M u)_i = cu_i M_u ū_u + cv_i M_v ū_v + c_g g_i (Σ_j g_j·u_j)
+                            + c_s (cu_i ū_v + cv_i ū_u) + c_d n̂ (n̂·Σ_j u_j),
+                  ū_u = Σ_j cu_j u_j, ū_v = Σ_j cv_j u_j,
+                  M_u w = c_outer ŵ_u (ŵ_u·w) + c_eye w   (constants as in triangle_blocks)
+        bend:     (M u)_v = c_g ∇θ_v (∇θ·u) + k_weight k_b θ Σ_w ∇²θ_vw u_w   (exact only),
+
+    so the product costs O(m) per element instead of O(m²). ``layouts`` is the model's
+    ``(tri_layout, bend_layout)``."""
     _check_jacobian(jacobian)
     n = u.shape[0]
-    TL, BL = model.tri_layout, model.bend_layout
-    tf, bf = terms.tri, terms.bend
+    TL, BL = layouts
     U = lay.gather(TL, u)
     ku, kv, ks = _curvature(tf, jacobian)
     ubar_u = sum(tf.cu[i] * U[i] for i in range(3))
     ubar_v = sum(tf.cv[i] * U[i] for i in range(3))
+    s2 = tf.s * tf.s
 
     def stretch_apply(w_hat, kc, w):
-        # M w / k_st = (s² − kc) ŵ (ŵ·w) + kc w
-        return params.k_stretch * ((tf.s * tf.s - kc) * vec3.dot(w_hat, w) * w_hat + kc * w)
+        c_outer = k_weight * params.k_stretch * (s2 - kc) + d_weight * params.d_stretch * s2
+        return c_outer * vec3.dot(w_hat, w) * w_hat + k_weight * params.k_stretch * kc * w
 
     Mu_u, Mv_v = stretch_apply(tf.wu_hat, ku, ubar_u), stretch_apply(tf.wv_hat, kv, ubar_v)
-    gu = params.k_shear * _contract(tf.g, U)
-    cs = params.k_shear * ks
+    gu = (k_weight * params.k_shear + d_weight * params.d_shear) * _contract(tf.g, U)
+    cs = k_weight * params.k_shear * ks
+    c_d = d_weight * params.k_drag * tf.area / 9.0
+    drag = c_d * vec3.dot(tf.n_hat, U[0] + U[1] + U[2]) * tf.n_hat
     y_tri = (tf.cu[:, None] * (Mu_u + cs * ubar_v)[None] + tf.cv[:, None] * (Mv_v + cs * ubar_u)[None]
-             + gu * tf.g)
+             + gu * tf.g + drag[None])
     Ub = lay.gather(BL, u)
-    y_bend = params.k_bend * _contract(bf.grad, Ub) * bf.grad
+    c_g = k_weight * params.k_bend + d_weight * params.d_bend
+    y_bend = c_g * _contract(bf.grad, Ub) * bf.grad
     if jacobian == "exact":
         H = bf.hess
-        y_bend = y_bend + params.k_bend * bf.theta * sum(
+        y_bend = y_bend + k_weight * params.k_bend * bf.theta * sum(
             H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
     return lay.scatter(TL, lay.mask(TL, y_tri), n) + lay.scatter(BL, lay.mask(BL, y_bend), n)
 

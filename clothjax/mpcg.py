@@ -127,8 +127,8 @@ def _operators(pattern, blocks, S9, P9):
     return A, filt, op, precond
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _solve(offsets, options, cols, diag_k, blocks, b, z, S9, P9, guess):
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _solve(offsets, options, product_fn, cols, diag_k, blocks, b, z, S9, P9, guess, product_args):
     tol, max_iter, method = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
     rhs = filt(b - A(z))
@@ -140,15 +140,21 @@ def _solve(offsets, options, cols, diag_k, blocks, b, z, S9, P9, guess):
 
 
 @_solve.defjvp
-def _solve_jvp(offsets, options, primals, tangents):
-    cols, diag_k, blocks, b, z, S9, P9, guess = primals
+def _solve_jvp(offsets, options, product_fn, primals, tangents):
+    cols, diag_k, blocks, b, z, S9, P9, guess, product_args = primals
     d_blocks, db, dz = tangents[2:5]
-    dv, info = _solve(offsets, options, cols, diag_k, blocks, b, z, S9, P9, guess)
+    dv, info = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
     tol, max_iter, method = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
-    t_rhs = filt(db - A(dz) - matvec_cols(cols, offsets, d_blocks, dv))
+    if product_fn is None:
+        dA_dv = matvec_cols(cols, offsets, d_blocks, dv)
+    else:
+        # dA·Δv from the matrix-free product's own tangent: cheaper than the tangent of the
+        # assembled blocks, and its transpose never touches the block assembly.
+        dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (tangents[8],))[1]
+    t_rhs = filt(db - A(dz) - dA_dv)
 
     def solve(o, r):
         if method == "dense":
@@ -162,7 +168,7 @@ def _solve_jvp(offsets, options, primals, tangents):
 
 
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
-                   max_iter: int = 1500, method: str = "mpcg"):
+                   max_iter: int = 1500, method: str = "mpcg", product=None):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
@@ -172,6 +178,10 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         guess: ``(n, 3)`` starting guess for Δv (default 0).
         tol, max_iter: the MPCG tolerance (relative, B&W's ε) and iteration cap.
         method: ``"mpcg"`` or ``"dense"`` (direct solve; tiny meshes and tests only).
+        product: optional ``(fn, args)`` with ``fn(args, u) = A u`` for ``u (n, 3)``, the same
+            matrix as ``blocks`` written matrix-free in terms of the differentiable ``args``.
+            When given, derivatives of A come from ``fn``'s tangent (``blocks`` is treated as
+            a constant), which spares forward and reverse mode the element-block assembly.
 
     Returns:
         ``(Δv (n, 3), CGInfo)``.
@@ -185,8 +195,11 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     S9 = to_rows(S)
     P9 = vec3.inv(vec3.matmul(vec3.matmul(S9, A_diag), S9) + eye[:, :, None] - S9)
     guess = jnp.zeros_like(b) if guess is None else lax.stop_gradient(guess)
-    dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method), structure.cols,
+    product_fn, product_args = (None, None) if product is None else product
+    if product is not None:
+        blocks = lax.stop_gradient(blocks)
+    dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method), product_fn, structure.cols,
                       structure.diag_k, blocks, b.T, z.T,
-                      S9, lax.stop_gradient(P9), guess.T)
+                      S9, lax.stop_gradient(P9), guess.T, product_args)
     return dv.T.reshape(n, 3), info
 

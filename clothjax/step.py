@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .colliders import nearest_contact
-from .forces import JACOBIANS, bend_blocks, element_terms, stiffness_product, triangle_blocks, vertex_masses
+from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, stiffness_product, triangle_blocks,
+                     vertex_masses)
 from .integrators import INTEGRATORS, coefficients
 from .model import ClothModel, Control, State
 from .mpcg import filtered_solve
 from . import layout as lay
-from .sparse import assemble, matvec
+from .sparse import assemble
 from .stretch_shear import stretch_magnitudes
 
 
@@ -110,6 +112,13 @@ def _constraints(model: ClothModel, control: Control, state: State, lin, h):
     return S, z, contact, normal, mu
 
 
+def _system_product(jacobian, args, u):
+    """A u = M u + Σ_e (β h² (−∂f/∂x) + α h (−∂f/∂v))_e u_e, matrix-free (the assembled A)."""
+    layouts, m, tf, bf, params, k_weight, d_weight = args
+    return m[:, None] * u + element_product(layouts, tf, bf, params, u, k_weight=k_weight,
+                                            d_weight=d_weight, jacobian=jacobian)
+
+
 def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
     """Advance ``state`` by ``dt`` seconds; returns ``(new_state, StepStats)``."""
     mesh, st = model.mesh, model.structure
@@ -126,13 +135,16 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     blocks = assemble(st, jnp.eye(3, dtype=x.dtype)[:, :, None] * m,
                       triangle_blocks(terms.tri, params, b, a, jacobian=jac),
                       bend_blocks(terms.bend, params, b, a, jacobian=jac), TL, BL)
-    A_mv = lambda y: matvec(st, blocks, y.T).T
+    # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
+    # from it instead of differentiating the block assembly.
+    product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
+    A_mv = lambda y: product[0](product[1], y)
     Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
     rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
     dv, info = filtered_solve(st, blocks, rhs, S, z, state.dv, tol=cfg.cg_tol,
-                              max_iter=cfg.cg_max_iter, method=cfg.method)
+                              max_iter=cfg.cg_max_iter, method=cfg.method, product=product)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:

@@ -144,16 +144,24 @@ def test_element_energies_in_layout_match_element_order():
 
 @pytest.mark.parametrize("permute", [False, True])
 @pytest.mark.parametrize("jacobian", ["exact", "projected"])
-def test_stiffness_product_matches_assembled_blocks(permute, jacobian):
-    # The factorised (−∂f/∂x)·u used in the right-hand side equals the element matrices'.
+@pytest.mark.parametrize("weights", [(1.0, 0.0), (0.3, 0.7)])
+def test_element_product_matches_assembled_blocks(permute, jacobian, weights):
+    # The factorised k_w·(−∂f/∂x)·u + d_w·(−∂f/∂v)·u (right-hand side, and the matrix-free
+    # product the implicit differentiation uses) equals the element matrices' product.
     model, x = _model(permute)
     rng = np.random.default_rng(3)
     u = rng.standard_normal(x.shape)
     terms = forces.element_terms(model, PARAMS, jnp.asarray(x), jnp.zeros_like(x))
-    K = _dense(model, forces.triangle_blocks(terms.tri, PARAMS, 1.0, 0.0, jacobian=jacobian),
-               forces.bend_blocks(terms.bend, PARAMS, 1.0, 0.0, jacobian=jacobian))
-    Ku = np.asarray(forces.stiffness_product(model, terms, PARAMS, jnp.asarray(u), jacobian=jacobian))
+    k_w, d_w = weights
+    K = _dense(model, forces.triangle_blocks(terms.tri, PARAMS, k_w, d_w, jacobian=jacobian),
+               forces.bend_blocks(terms.bend, PARAMS, k_w, d_w, jacobian=jacobian))
+    Ku = np.asarray(forces.element_product((model.tri_layout, model.bend_layout), terms.tri, terms.bend,
+                                           PARAMS, jnp.asarray(u), k_weight=k_w, d_weight=d_w,
+                                           jacobian=jacobian))
     np.testing.assert_allclose(Ku.ravel(), K @ u.ravel(), rtol=1e-10, atol=1e-10 * np.abs(K @ u.ravel()).max())
+    if weights == (1.0, 0.0):
+        Ks = np.asarray(forces.stiffness_product(model, terms, PARAMS, jnp.asarray(u), jacobian=jacobian))
+        np.testing.assert_allclose(Ks, Ku, rtol=1e-12, atol=1e-14)
 
 
 def test_projected_jacobian_is_positive_semidefinite_under_compression():
