@@ -1,6 +1,6 @@
 """Benchmark of the §5 matching pipeline on a synthetic frame with exact (u, v).
 
-Stages timed (median of --repeats runs): reference SIFT (with oblique views), capture SIFT,
+Stages timed (median of --repeats runs): reference SIFT (with oblique and scaled views), capture SIFT,
 seed-and-grow, verification, parameterisation (geodesic and capture-space).  Counts:
 detected / matched / verified features (cf. thesis Table 6.1) and precision (fraction of
 matches within 2 mm of the exact (u, v)); dense (u, v) RMS error of both interpolations.
@@ -41,7 +41,7 @@ def _timed(fn):
 def run_once(frame):
     f = frame
     times = {}
-    ref, times["reference SIFT (5 views)"] = _timed(lambda: detect_reference_features(f.reference))
+    ref, times["reference SIFT (7 views)"] = _timed(lambda: detect_reference_features(f.reference))
     cap, times["capture SIFT"] = _timed(lambda: detect_capture_features(f.image, f.mask))
     m, times["seed-and-grow"] = _timed(lambda: seed_and_grow(
         cap, ref, f.points, f.mask, metres_per_pixel=f.metres_per_pixel))
@@ -163,7 +163,8 @@ def main(argv=None) -> int:
     print(f"detected (capture): {len(r['cap'])}")
     print(f"matched:            {len(m)} ({len(m) / len(r['cap']):.0%} of detected), "
           f"precision {np.mean(err_m < 2):.3f} within 2 mm, from oblique views "
-          f"{np.mean(r['ref'].view[m.ref_index] > 0):.0%}, seed groups "
+          f"{np.mean((r['ref'].view[m.ref_index] >= 1) & (r['ref'].view[m.ref_index] <= 4)):.0%}, "
+          f"from scaled views {np.mean(r['ref'].view[m.ref_index] >= 5):.0%}, seed groups "
           f"{len(np.unique(m.seed_group))}")
     print(f"verified:           {keep.sum()} ({keep.sum() / len(r['cap']):.0%} of detected), "
           f"precision {np.mean(err_m[keep] < 2):.3f}; rejected {np.sum(~keep)} of which "

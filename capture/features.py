@@ -7,6 +7,20 @@ rendered as four simulated oblique views: scaled by 1/2 horizontally, vertically
 axes at +-45 degrees.  Features found in an oblique view are mapped back through T^-1 to
 reference coordinates and merged into the reference feature set.
 
+Scaled views (an extension of the same idea to isotropic scale): the reference is also shrunk
+to ``REFERENCE_SCALES`` (0.7 and 0.5; the thesis' scan, like SYNTH's, has about twice the
+capture's resolution on the cloth) and its features are mapped back the same way.  SIFT is
+scale-invariant only approximately at the finest scales, where most captured features are
+(median SIFT size 3 capture pixels): on the 1024x768 corner-lift frame of
+``benchmarks.matching_frames`` only 42 % of the captured features had a reference feature
+within 2 mm of their true (u, v) with descriptor distance < 250; the 0.5 view raised that to
+50 %, 0.7 + 0.5 to 58 % (0.85 ... 0.35 in six steps: 62 %, at 1.9x the reference features).
+
+Localisation: OpenCV's SIFT doubles the image with a half-pixel offset by default, which puts
+every keypoint about +1/4 pixel off in x and y; at two different resolutions that bias does not
+cancel (it was -0.18 reference pixels between matched capture/reference features), so SIFT
+runs with ``enable_precise_upscale``.
+
 Conventions: images are (H, W) uint8; pixel (x, y) = (column, row), origin at the top-left
 pixel centre.  SIFT angles (degrees) follow OpenCV: the orientation direction in (x right,
 y down) pixel coordinates is (cos a, sin a).
@@ -23,6 +37,8 @@ import numpy as np
 # compressed, in the order of Fig. 5.3 (horizontal, vertical, then the two diagonals).
 OBLIQUE_AXES_DEG = (0.0, 90.0, 45.0, -45.0)
 OBLIQUE_SCALE = 0.5
+# Isotropically shrunk reference views (see the module docstring), view ids 5, 6, ...
+REFERENCE_SCALES = (0.7, 0.5)
 
 
 @dataclass(frozen=True)
@@ -35,7 +51,7 @@ class Features:
     angle: (N,) float64 orientation, degrees in [0, 360).
     desc:  (N, 128) float32 SIFT descriptors.
     view:  (N,) int64; 0 = straight reference (or a captured image), 1..4 = oblique views in
-           the order of ``OBLIQUE_AXES_DEG``.
+           the order of ``OBLIQUE_AXES_DEG``, 5.. = scaled views in the order of ``scales``.
     """
 
     xy: np.ndarray
@@ -72,7 +88,8 @@ def _check_image(image, name: str) -> np.ndarray:
 
 
 def _sift(image: np.ndarray, mask: np.ndarray | None, max_features: int | None):
-    sift = cv2.SIFT_create(nfeatures=0 if max_features is None else int(max_features))
+    sift = cv2.SIFT_create(nfeatures=0 if max_features is None else int(max_features),
+                           enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(image, mask)
     if not kps:
         return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.float32)
@@ -123,8 +140,23 @@ def _oblique_view_features(reference: np.ndarray, T: np.ndarray, max_features: i
     return ref_xy[keep], ref_scale[keep], ref_angle[keep], desc[keep]
 
 
+def _scaled_view_features(reference: np.ndarray, scale: float, max_features: int | None):
+    """SIFT in the reference shrunk by ``scale`` (area averaging), mapped back to reference
+    coordinates: with INTER_AREA pixel centre x' of the view covers reference x = (x' + 1/2) s - 1/2,
+    s = W / W' per axis; sizes grow by sqrt(s_x s_y), angles are unchanged."""
+    h, w = reference.shape
+    size = (max(16, round(w * scale)), max(16, round(h * scale)))
+    view = cv2.resize(reference, size, interpolation=cv2.INTER_AREA)
+    sx, sy = w / size[0], h / size[1]
+    xy, s, a, desc = _sift(view, None, max_features)
+    ref_xy = (xy + 0.5) * [sx, sy] - 0.5
+    ref_xy = np.clip(ref_xy, 0, [w - 1, h - 1])
+    return ref_xy, s * np.sqrt(sx * sy), a, desc
+
+
 def detect_reference_features(reference, *, oblique: bool = True, max_features: int | None = None,
-                              oblique_scale: float = OBLIQUE_SCALE) -> Features:
+                              oblique_scale: float = OBLIQUE_SCALE,
+                              scales=REFERENCE_SCALES) -> Features:
     """SIFT features of the flat reference scan, with the §5.1 oblique views merged in.
 
     reference:     (H, W) uint8 greyscale scan of the flattened cloth.
@@ -132,7 +164,9 @@ def detect_reference_features(reference, *, oblique: bool = True, max_features: 
                    positions/scales/orientations mapped back through T^-1.
     max_features:  keep at most this many (strongest) features PER VIEW; None = all.
     oblique_scale: compression factor of the oblique views (thesis: 1/2).
-    Returns Features with xy in reference pixel coordinates and ``view`` 0..4.
+    scales:        isotropic shrink factors of the extra scaled views (module docstring);
+                   () for the thesis' five views only.
+    Returns Features with xy in reference pixel coordinates and ``view`` 0..4 (+ 5.. scaled).
     """
     reference = _check_image(reference, "reference")
     xy, s, a, desc = _sift(reference, None, max_features)
@@ -142,6 +176,11 @@ def detect_reference_features(reference, *, oblique: bool = True, max_features: 
             T = oblique_transform(axis, oblique_scale)
             oxy, os_, oa, odesc = _oblique_view_features(reference, T, max_features)
             parts.append((oxy, os_, oa, odesc, np.full(len(oxy), k, np.int64)))
+    for k, sc in enumerate(scales, start=1 + len(OBLIQUE_AXES_DEG)):
+        if not 0 < sc < 1:
+            raise ValueError(f"scales: expected shrink factors in (0, 1), got {sc}")
+        sxy, ss, sa, sdesc = _scaled_view_features(reference, sc, max_features)
+        parts.append((sxy, ss, sa, sdesc, np.full(len(sxy), k, np.int64)))
     feats = Features(*(np.concatenate([p[i] for p in parts]) for i in range(5)))
     if len(feats) == 0:
         raise ValueError("reference: SIFT found no features (is the image blank?)")

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 DEFAULT_JUMP_FACTOR = 6.0
+_CHUNK_SAMPLES = 1 << 17
 
 
 @dataclass(frozen=True)
@@ -158,16 +159,6 @@ class _Lines:
         self.c1, self.c2 = c1, c2
 
 
-def _lines(points, c1, c2, samples_per_pixel, footprint, jump_factor) -> _Lines:
-    surf = prepare_surface(points)
-    c1, c2 = _check_pairs(c1, c2)
-    if samples_per_pixel <= 0:
-        raise ValueError(f"samples_per_pixel: expected > 0, got {samples_per_pixel}")
-    if footprint is None:
-        footprint = surf.footprint
-    return _Lines(surf, c1, c2, samples_per_pixel, footprint, jump_factor)
-
-
 def geodesic_distance(points, c1, c2, *, samples_per_pixel: float = 1.0,
                       footprint: float | None = None,
                       jump_factor: float = DEFAULT_JUMP_FACTOR) -> tuple[np.ndarray, np.ndarray]:
@@ -183,12 +174,26 @@ def geodesic_distance(points, c1, c2, *, samples_per_pixel: float = 1.0,
              occluded (P,) bool, True where the line crosses a discontinuity or unknown surface;
              the distance then sums only the seen parts and underestimates g).
     """
-    L = _lines(points, c1, c2, samples_per_pixel, footprint, jump_factor)
-    P = len(L.n)
-    dist = np.bincount(L.seg[:-1], weights=L.step_len, minlength=P) if P else np.zeros(0)
-    occluded = (np.bincount(L.seg[:-1], weights=L.step_bad, minlength=P) > 0) if P else \
-        np.zeros(0, bool)
-    dist = np.where(L.endpoint_known, dist, np.nan)
+    surf = prepare_surface(points)
+    c1, c2 = _check_pairs(c1, c2)
+    if samples_per_pixel <= 0:
+        raise ValueError(f"samples_per_pixel: expected > 0, got {samples_per_pixel}")
+    fp = surf.footprint if footprint is None else footprint
+    dist = np.full(len(c1), np.nan)
+    occluded = np.zeros(len(c1), bool)
+    # Chunks of about _CHUNK_SAMPLES samples keep the ragged arrays in cache (2-4x faster
+    # than one huge array for the ~10^6 samples of all seed-and-grow neighbour pairs).
+    n = np.ceil(np.linalg.norm(c2 - c1, axis=1) * samples_per_pixel) + 1
+    bounds = np.searchsorted(np.cumsum(n), np.arange(1, int(n.sum() // _CHUNK_SAMPLES) + 1)
+                             * _CHUNK_SAMPLES)
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(c1)]):
+        if hi <= lo:
+            continue
+        L = _Lines(surf, c1[lo:hi], c2[lo:hi], samples_per_pixel, fp, jump_factor)
+        P = hi - lo
+        d = np.bincount(L.seg[:-1], weights=L.step_len, minlength=P)
+        occluded[lo:hi] = np.bincount(L.seg[:-1], weights=L.step_bad, minlength=P) > 0
+        dist[lo:hi] = np.where(L.endpoint_known, d, np.nan)
     return dist, occluded
 
 

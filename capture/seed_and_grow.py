@@ -28,13 +28,27 @@ positions; the one closest in feature space is accepted if that distance is belo
 is rejected and its few grown features return to unknown.
 
 Matches are one-to-one: a reference feature is used at most once.
+
+Parameters the thesis leaves open, chosen by measurement on the 1024x768 thesis-like frames of
+``benchmarks.matching_frames`` (corner lift frames 0, 2, 3, 5, ground truth from the synth):
+
+* ``max_distance`` = 300 (OpenCV SIFT descriptors have norm 512; random pairs are 390-540
+  apart, the best wrong candidate within 40 reference px of the truth is > 290 in 95 % of
+  cases).  Verified share of detected 53.8 / 57.4 / 61.1 % at 250 / 275 / 300 with precision
+  (after the four verification stages) 99.65 / 99.49 / 99.36 % on frame 0.  Of the captured
+  features only ~58 % have a reference feature within 2 mm of their true (u, v) with distance
+  < 250, ~66 % with < 300, so the threshold, not the growth, bounds the match count: seed-and-
+  grow already matched 99 % of those "matchable" features (benchmarks.matching_diagnose).
+* ``r_c`` = 15 capture px (about 2.5 feature spacings; 12 / 15 / 20 px gave 4254 / 4276 / 4276
+  verified at d < 250 on frame 0, and the neighbour pairs, hence the cost, grow as r_c^2).
+* seeding: lowering ``min_seed_scale`` to 2, ``ratio`` 0.85 or ``min_group_size`` 4 changed
+  nothing on the corner frames and at most 4 % on the blurred fall, so the defaults stay.
 """
 
 from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
-from itertools import chain
 
 import cv2
 import numpy as np
@@ -113,15 +127,25 @@ def ring_radii(g, occluded, *, metres_per_pixel, k_s, position_tol, occluded_out
 
 
 class _Matcher:
+    """State of one seed-and-grow run.
+
+    The capture-space neighbourhoods N(c) (radius r_c) and the ring radii of every neighbouring
+    pair are computed once, up front ("binning in a preprocessing stage", §5.2.2): g~ of all
+    pairs within r_c is one vectorised line integration, stored as a CSR adjacency.  Growth then
+    does, per source, one reference k-d tree query (radius = the largest outer radius of its
+    neighbours) and one matrix product for the descriptor distances of all (neighbour,
+    candidate) pairs, masked by each neighbour's ring.
+    """
+
     def __init__(self, cap, ref, points, mask, metres_per_pixel, k_s, r_c, ratio, max_distance,
                  position_tol, occluded_outer_factor, min_group_size, flann_checks):
         self.cap, self.ref = cap, ref
         self.surf = prepare_surface(points)
         self.mpp, self.k_s, self.r_c = metres_per_pixel, k_s, r_c
         self.ratio, self.max_distance = ratio, max_distance
-        self.occ_factor, self.min_group = occluded_outer_factor, min_group_size
-        self.tol = (max(metres_per_pixel, self.surf.footprint) if position_tol is None
-                    else position_tol)
+        self.min_group = min_group_size
+        tol = (max(metres_per_pixel, self.surf.footprint) if position_tol is None
+               else position_tol)
         xyz = sample_points(self.surf, cap.xy)
         ix = np.clip(np.round(cap.xy).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
         self.usable = np.isfinite(xyz).all(axis=1) & mask[ix[:, 1], ix[:, 0]]
@@ -129,11 +153,30 @@ class _Matcher:
         self.match = np.full(len(cap), -1)
         self.group = np.full(len(cap), -1)
         self.ref_used = np.zeros(len(ref), bool)
-        self.cap_tree = cKDTree(cap.xy)
         self.ref_tree = cKDTree(ref.xy)
-        self.flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": flann_checks})
-        self.flann.add([np.ascontiguousarray(ref.desc)])
-        self.flann.train()
+        self.ref_xy = np.ascontiguousarray(ref.xy)
+        self.ref_desc = np.ascontiguousarray(ref.desc, dtype=np.float32)
+        self.cap_desc = np.ascontiguousarray(cap.desc, dtype=np.float32)
+        self.cap_sq = np.einsum("ij,ij->i", self.cap_desc, self.cap_desc)
+        self.ref_sq = np.einsum("ij,ij->i", self.ref_desc, self.ref_desc)
+        # N(c) for every usable feature, with the ring radii of Eq. 5.3 per directed pair.
+        use = np.flatnonzero(self.usable)
+        pairs = cKDTree(cap.xy[use]).query_pairs(r_c, output_type="ndarray")
+        a, b = use[pairs[:, 0]], use[pairs[:, 1]]
+        g, occ = geodesic_distance(self.surf, cap.xy[a], cap.xy[b])
+        ok = np.isfinite(g)
+        a, b, g, occ = a[ok], b[ok], g[ok], occ[ok]
+        inner, outer = ring_radii(g, occ, metres_per_pixel=metres_per_pixel, k_s=k_s,
+                                  position_tol=tol, occluded_outer_factor=occluded_outer_factor)
+        src, dst = np.concatenate([a, b]), np.concatenate([b, a])
+        o = np.argsort(src, kind="stable")
+        self.nb = dst[o]
+        self.nb_inner = np.concatenate([inner, inner])[o]
+        self.nb_outer = np.concatenate([outer, outer])[o]
+        self.nb_ptr = np.searchsorted(src[o], np.arange(len(cap) + 1))
+        # The compression-bounded outer radius of a pair at the full r_c (see ``expand``).
+        self.wide_outer = (r_c * self.surf.footprint / (1.0 - k_s) + 2 * tol) / metres_per_pixel
+        self.flann = _flann_index(ref.desc, flann_checks)
         self.order: list[int] = []
 
     # -- seeding (§5.2.1) -------------------------------------------------------------------
@@ -141,8 +184,8 @@ class _Matcher:
         """(feature distance, cap index, ref index) of tier seeds passing the ratio test.
 
         The second-nearest neighbour of the ratio test is the nearest one at a different
-        reference position (> 2 px away): the oblique views hold near-copies of the same
-        physical feature, which must not count as a rival.
+        reference position (> 2 px away): the extra reference views hold near-copies of the
+        same physical feature, which must not count as a rival.
         """
         if len(idx) == 0:
             return []
@@ -171,54 +214,67 @@ class _Matcher:
         self.ref_used[r] = True
         self.order.append(c)
 
+    def expand(self, cs: int) -> list[tuple[float, int, int]]:
+        """Best ring candidate (distance, c_n, r_n) below ``max_distance`` for every unknown
+        neighbour c_n of the matched source c_s, best first."""
+        lo, hi = self.nb_ptr[cs], self.nb_ptr[cs + 1]
+        nb = self.nb[lo:hi]
+        live = self.state[nb] == UNKNOWN
+        if not live.any():
+            return []
+        nb, inner, outer = nb[live], self.nb_inner[lo:hi][live], self.nb_outer[lo:hi][live]
+        p_rs = self.ref.xy[self.match[cs]]
+        # Neighbours across an occlusion have much wider rings; search them separately so the
+        # common case queries only the compression-bounded disc.
+        # Split by ring size so each reference query covers little more than its rings: the
+        # near and far halves of N(c_s), and (rare) the much wider rings across occlusions.
+        wide = outer > self.wide_outer
+        far = outer > 0.5 * self.wide_outer
+        out = []
+        for sel in (~far, far & ~wide, wide):
+            if sel.any():
+                out += self._best_in_rings(nb[sel], inner[sel], outer[sel], p_rs)
+        out.sort()
+        return out
+
+    def _best_in_rings(self, nb, inner, outer, p_rs):
+        cand = np.asarray(self.ref_tree.query_ball_point(p_rs, float(outer.max()),
+                                                         return_sorted=False), dtype=np.intp)
+        if cand.size == 0:
+            return []
+        dx = self.ref_xy[cand] - p_rs
+        rad = np.sqrt(dx[:, 0] ** 2 + dx[:, 1] ** 2)
+        cand_ok = (rad > inner.min()) & ~self.ref_used[cand]
+        cand, rad = cand[cand_ok], rad[cand_ok]
+        if cand.size == 0:
+            return []
+        # cv2.gemm: numpy's matmul goes to a multi-threaded BLAS whose start-up dominates these
+        # small products (30 x 128 x 300), up to 100x slower on a loaded 2-core machine.
+        dot = cv2.gemm(self.cap_desc[nb], self.ref_desc[cand], -2.0, None, 0.0,
+                       flags=cv2.GEMM_2_T)
+        dot += self.ref_sq[cand][None, :]
+        outside = (rad[None, :] <= inner[:, None]) | (rad[None, :] >= outer[:, None])
+        dot[outside] = np.inf
+        k = np.argmin(dot, axis=1)
+        d2 = dot[np.arange(len(nb)), k] + self.cap_sq[nb]
+        good = np.flatnonzero(d2 < self.max_distance ** 2)
+        d = np.sqrt(np.maximum(d2[good], 0.0))
+        return [(float(di), int(nb[i]), int(cand[k[i]])) for di, i in zip(d, good)]
+
     def grow(self, seed: int, r_seed: int, gid: int) -> bool:
         """Grow seed group ``gid`` from the seed match (seed, r_seed); False if it failed."""
-        cap, ref = self.cap, self.ref
+        xy = self.cap.xy
         self._accept(seed, r_seed, gid)
         members = [seed]
         heap = [(0.0, seed)]
         while heap:
             _, cs = heapq.heappop(heap)
-            nb = np.array(self.cap_tree.query_ball_point(cap.xy[cs], self.r_c), dtype=np.intp)
-            nb = nb[self.state[nb] == UNKNOWN]
-            if nb.size == 0:
-                continue
-            g, occ = geodesic_distance(self.surf, np.repeat(cap.xy[cs][None], nb.size, 0),
-                                       cap.xy[nb])
-            ok = np.isfinite(g)
-            nb, g, occ = nb[ok], g[ok], occ[ok]
-            if nb.size == 0:
-                continue
-            inner, outer = ring_radii(g, occ, metres_per_pixel=self.mpp, k_s=self.k_s,
-                                      position_tol=self.tol,
-                                      occluded_outer_factor=self.occ_factor)
-            rs = self.match[cs]
-            cand = self.ref_tree.query_ball_point(np.repeat(ref.xy[rs][None], nb.size, 0), outer)
-            counts = np.fromiter((len(c) for c in cand), np.intp, nb.size)
-            if counts.sum() == 0:
-                continue
-            owner = np.repeat(np.arange(nb.size), counts)
-            rc = np.fromiter(chain.from_iterable(cand), np.intp, int(counts.sum()))
-            rad = np.linalg.norm(ref.xy[rc] - ref.xy[rs], axis=1)
-            keep = (rad > inner[owner]) & ~self.ref_used[rc]
-            owner, rc = owner[keep], rc[keep]
-            if owner.size == 0:
-                continue
-            dist = np.linalg.norm(cap.desc[nb[owner]] - ref.desc[rc], axis=1)
-            # Best candidate per neighbour: sort by (owner, distance), take the first of each.
-            o = np.lexsort((dist, owner))
-            owner, rc, dist = owner[o], rc[o], dist[o]
-            first = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-            best_owner, best_r, best_d = owner[first], rc[first], dist[first]
-            good = best_d < self.max_distance
-            order = np.argsort(best_d)
-            for k in order[good[order]]:
-                c, r = int(nb[best_owner[k]]), int(best_r[k])
+            for _, c, r in self.expand(cs):
                 if self.ref_used[r] or self.state[c] != UNKNOWN:
                     continue
                 self._accept(c, r, gid)
                 members.append(c)
-                heapq.heappush(heap, (float(np.hypot(*(cap.xy[c] - cap.xy[seed]))), c))
+                heapq.heappush(heap, (float(np.hypot(*(xy[c] - xy[seed]))), c))
         if len(members) < self.min_group:
             # The seed failed to grow (§5.2.1): reject it, release what it grew.
             for c in members:
@@ -226,10 +282,28 @@ class _Matcher:
                 self.state[c] = UNKNOWN
                 self.match[c] = -1
                 self.group[c] = -1
-                self.order.remove(c)
+            del self.order[-len(members):]
             self.state[seed] = REJECTED
             return False
         return True
+
+
+_FLANN_CACHE: dict = {}
+
+
+def _flann_index(desc: np.ndarray, checks: int):
+    """FLANN randomised k-d trees (4) over the reference descriptors, built once per reference
+    feature set and reused for every frame of a run (the build is ~0.5 s for 60k features)."""
+    key = (id(desc), desc.shape, int(checks))
+    hit = _FLANN_CACHE.get(key)
+    if hit is not None and hit[0] is desc:
+        return hit[1]
+    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": int(checks)})
+    flann.add([np.ascontiguousarray(desc, dtype=np.float32)])
+    flann.train()
+    _FLANN_CACHE.clear()
+    _FLANN_CACHE[key] = (desc, flann)
+    return flann
 
 
 def scale_tiers(scale: np.ndarray, *, min_seed_scale: float, tier_ratio: float) -> list[np.ndarray]:
@@ -250,8 +324,8 @@ def scale_tiers(scale: np.ndarray, *, min_seed_scale: float, tier_ratio: float) 
 
 
 def seed_and_grow(cap: Features, ref: Features, points, mask, *, metres_per_pixel: float,
-                  k_s: float = 0.10, r_c: float = 20.0, ratio: float = 0.8,
-                  max_distance: float = 250.0, position_tol: float | None = None,
+                  k_s: float = 0.10, r_c: float = 15.0, ratio: float = 0.8,
+                  max_distance: float = 300.0, position_tol: float | None = None,
                   occluded_outer_factor: float = 3.0, min_group_size: int = 3,
                   min_seed_scale: float = 3.0, tier_ratio: float = 1.5, flann_checks: int = 64,
                   progress: bool = False) -> Matches:

@@ -19,7 +19,19 @@ Three stages (§5.3):
 
 1. feature errors within each seed group (triangulating that group alone);
 2. seed errors between seed groups (one group rejected per round; ties -> smaller group);
-3. feature errors again over all remaining features (cleans up seed-group borders).
+3. feature errors again over all remaining features (cleans up seed-group borders);
+4. (ours) local affine consistency: a feature whose (u, v) is more than
+   ``max_affine_residual`` (2 mm) from the affine map fitted to its Delaunay neighbours alone is
+   rejected (``reject_affine_outliers``).
+
+Why stage 4: on the 1024x768 thesis-like corner-lift frames the verified features that were
+wrong after stages 1-3 (about 1.7 % of them at the seed-and-grow defaults) were not gross
+mismatches but 2-3 mm localisation outliers (median 2.3 mm; none > 5 mm), mostly from oblique
+views (7-9 % wrong there vs 1.5 % for the straight view) and descriptor distances 250-300.
+Eq. 5.3 compares edge LENGTHS on ~1 cm Delaunay edges with a 10 % + position_tol band, so a
+2-3 mm displacement, above all one across the edge, passes.  The affine prediction from
+~6 neighbours (their own errors are ~0.3 mm) catches it: precision 98.3 -> 99.36 % for 1.3 %
+fewer verified features (frame 0; 18 correct features lost per 51 wrong removed).
 
 Only rejection happens here; matches are never changed.
 """
@@ -81,28 +93,52 @@ class EdgeVotes:
 def delaunay_edges(xy: np.ndarray) -> np.ndarray:
     """Unique edges (E, 2) int, i < j, of the Delaunay triangulation of (N, 2) points.
 
-    Returns an empty (0, 2) array when fewer than 3 points or all are collinear.
+    SIFT often reports one position several times (one keypoint per dominant orientation):
+    only distinct positions are triangulated, and each repeated point (or one Qhull leaves out
+    as coplanar) gets an edge to its triangulated twin and copies of that twin's edges, so
+    every feature is voted on.  Returns an empty (0, 2) array when fewer than 3 distinct points
+    or all are collinear.
     """
+    xy = np.asarray(xy, dtype=np.float64)
     if len(xy) < 3:
         return np.zeros((0, 2), np.intp)
+    # Distinct positions (viewing (x, y) as one complex number sorts far faster than axis=0).
+    key = np.ascontiguousarray(xy).view(np.complex128).ravel()
+    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    inv = inv.ravel()
+    if len(first) < 3:
+        return np.zeros((0, 2), np.intp)
     try:
-        tri = Delaunay(xy)
+        tri = Delaunay(xy[first])
     except QhullError:
         return np.zeros((0, 2), np.intp)
-    s = tri.simplices
-    e = np.concatenate([s[:, [0, 1]], s[:, [1, 2]], s[:, [2, 0]]])
+    twin = first[inv]                      # original index of each point's triangulated twin
     if len(tri.coplanar):
-        # Points Qhull left out (SIFT often reports several orientations at one position):
-        # each gets an edge to its coincident vertex and copies of that vertex's edges, so
-        # every feature is voted on.
-        extra = [e]
-        for p, _, q in tri.coplanar:
-            nb = np.concatenate([e[e[:, 0] == q, 1], e[e[:, 1] == q, 0], [q]])
-            extra.append(np.stack([np.full(len(nb), p), nb], axis=1))
-        e = np.concatenate(extra)
-    e.sort(axis=1)
-    e = e[e[:, 0] != e[:, 1]]
-    return np.unique(e, axis=0)
+        twin[first[tri.coplanar[:, 0]]] = first[tri.coplanar[:, 2]]
+        twin = twin[twin]                  # duplicates of a coplanar point follow it
+    s = first[tri.simplices]
+    e = _unique_edges(np.concatenate([s[:, [0, 1]], s[:, [1, 2]], s[:, [2, 0]]]), len(xy))
+    dup = np.flatnonzero(twin != np.arange(len(xy)))
+    if dup.size:
+        # CSR adjacency of the triangulated points, then each duplicate copies its twin's row.
+        both = np.concatenate([e, e[:, ::-1]])
+        both = both[np.argsort(both[:, 0], kind="stable")]
+        ptr = np.searchsorted(both[:, 0], np.arange(len(xy) + 1))
+        cnt = ptr[twin[dup] + 1] - ptr[twin[dup]]
+        owner = np.repeat(dup, cnt)
+        local = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        nbr = both[np.repeat(ptr[twin[dup]], cnt) + local, 1]
+        extra = np.concatenate([np.stack([owner, nbr], 1), np.stack([dup, twin[dup]], 1)])
+        e = _unique_edges(np.concatenate([e, extra]), len(xy))
+    return e[e[:, 0] != e[:, 1]]
+
+
+def _unique_edges(e: np.ndarray, n: int) -> np.ndarray:
+    """Distinct undirected edges (i < j) of (E, 2) int pairs over n points, sorted."""
+    lo = np.minimum(e[:, 0], e[:, 1]).astype(np.int64)
+    hi = np.maximum(e[:, 0], e[:, 1]).astype(np.int64)
+    k = np.unique(lo * n + hi)
+    return np.stack([k // n, k % n], axis=1).astype(np.intp)
 
 
 def reject_feature_errors(items: np.ndarray, votes: EdgeVotes, threshold: float) -> np.ndarray:
@@ -172,9 +208,70 @@ def reject_seed_errors(items: np.ndarray, votes: EdgeVotes, threshold: float) ->
     return alive
 
 
+def affine_residuals(xy: np.ndarray, uv: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Leave-one-out local-affine prediction error |uv_i - uv^(i)| per point (metres).
+
+    uv^(i) is the value at xy_i of the affine map uv = A (xy - xy_i) + b fitted by least squares
+    to i's Delaunay neighbours alone (weights 1 / capture distance); NaN where i has fewer than
+    three neighbours or they are collinear.  xy (N, 2), uv (N, 2), edges (E, 2) into them.
+    """
+    n = len(xy)
+    a = np.concatenate([edges[:, 0], edges[:, 1]])
+    b = np.concatenate([edges[:, 1], edges[:, 0]])
+    d = xy[b] - xy[a]
+    X = np.stack([d[:, 0], d[:, 1], np.ones(len(d))], axis=1)
+    w = 1.0 / np.maximum(np.linalg.norm(d, axis=1), 1.0)
+    M = np.zeros((n, 9))
+    Y = np.zeros((n, 6))
+    for k in range(3):
+        for l in range(3):
+            M[:, 3 * k + l] = np.bincount(a, weights=w * X[:, k] * X[:, l], minlength=n)
+        for c in range(2):
+            Y[:, 2 * k + c] = np.bincount(a, weights=w * X[:, k] * uv[b, c], minlength=n)
+    M, Y = M.reshape(n, 3, 3), Y.reshape(n, 3, 2)
+    deg = np.bincount(a, minlength=n)
+    # Collinear or too few neighbours: the 2x2 spatial block is (near) singular.
+    spatial = M[:, :2, :2]
+    tr = spatial[:, 0, 0] + spatial[:, 1, 1]
+    det = spatial[:, 0, 0] * spatial[:, 1, 1] - spatial[:, 0, 1] * spatial[:, 1, 0]
+    ok = (deg >= 3) & (det > 1e-3 * np.maximum(tr, 1e-300) ** 2)
+    res = np.full(n, np.nan)
+    if ok.any():
+        sol = np.linalg.solve(M[ok], Y[ok])
+        res[ok] = np.linalg.norm(sol[:, 2, :] - uv[ok], axis=1)
+    return res
+
+
+def reject_affine_outliers(items: np.ndarray, matches: Matches, max_residual: float) -> np.ndarray:
+    """Stage 4 (ours): reject features whose (u, v) is more than ``max_residual`` metres from
+    the local affine prediction of their Delaunay neighbours (``affine_residuals``).
+
+    The Eq. 5.3 votes only test edge LENGTHS; a feature displaced by 2-3 mm along the
+    perpendicular of its short (~10 px) Delaunay edges passes them all.  Like stages 1 and 3,
+    each round rejects every outlier that is the worst among its outlying neighbours, then
+    re-triangulates.  items: sorted indices into ``matches``; returns the survivors.
+    """
+    alive = items.copy()
+    while len(alive) >= 4:
+        xy, uv = matches.cap_xy[alive], matches.uv[alive]
+        e = delaunay_edges(xy)
+        if len(e) == 0:
+            break
+        res = np.nan_to_num(affine_residuals(xy, uv, e), nan=0.0)
+        bad = res > max_residual
+        if not bad.any():
+            break
+        rival = np.zeros(len(alive))
+        np.maximum.at(rival, e[:, 0], np.where(bad[e[:, 1]], res[e[:, 1]], 0.0))
+        np.maximum.at(rival, e[:, 1], np.where(bad[e[:, 0]], res[e[:, 0]], 0.0))
+        alive = alive[~(bad & (res >= rival))]
+    return alive
+
+
 def verify(matches: Matches, points, *, metres_per_pixel: float, k_s: float = 0.10,
            threshold: float = 0.7, position_tol: float | None = None,
-           jump_factor: float = DEFAULT_JUMP_FACTOR) -> np.ndarray:
+           jump_factor: float = DEFAULT_JUMP_FACTOR,
+           max_affine_residual: float | None = 0.002) -> np.ndarray:
     """Three-stage Delaunay-voting verification of matches (thesis §5.3).
 
     matches: Matches from ``seed_and_grow`` (cap_xy, uv, seed_group are used).
@@ -184,6 +281,7 @@ def verify(matches: Matches, points, *, metres_per_pixel: float, k_s: float = 0.
     threshold: minimum mean vote (fraction of passing edges) an item must reach.
     position_tol: metres of slack on both constraint bounds (default
                   max(metres_per_pixel, capture pixel footprint)).
+    max_affine_residual: metres; stage 4 (``reject_affine_outliers``) threshold, None = skip.
     Returns (M,) bool, True for matches kept.
     """
     if not isinstance(matches, Matches):
@@ -211,5 +309,8 @@ def verify(matches: Matches, points, *, metres_per_pixel: float, k_s: float = 0.
     alive = reject_seed_errors(alive, votes, threshold)
     # Stage 3: feature errors over all remaining features.
     alive = reject_feature_errors(alive, votes, threshold)
+    # Stage 4 (ours): local affine consistency.
+    if max_affine_residual is not None:
+        alive = reject_affine_outliers(alive, matches, max_affine_residual)
     keep[alive] = True
     return keep

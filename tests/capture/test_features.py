@@ -1,4 +1,4 @@
-"""SIFT features on the reference (with §5.1 oblique views) and on captured images."""
+"""SIFT features on the reference (with §5.1 oblique views and scaled views) and on captured images."""
 
 import cv2
 import numpy as np
@@ -73,12 +73,46 @@ def test_oblique_features_map_back_to_true_reference_positions():
 def test_reference_feature_views_and_bounds(reference):
     f = detect_reference_features(reference)
     assert f.desc.shape == (len(f), 128) and f.desc.dtype == np.float32
-    assert set(np.unique(f.view)) == {0, 1, 2, 3, 4}
+    assert set(np.unique(f.view)) == {0, 1, 2, 3, 4, 5, 6}
     h, w = reference.shape
     assert (f.xy >= 0).all() and (f.xy[:, 0] <= w - 1).all() and (f.xy[:, 1] <= h - 1).all()
     assert ((f.angle >= 0) & (f.angle < 360)).all()
-    limited = detect_reference_features(reference, oblique=False, max_features=100)
+    limited = detect_reference_features(reference, oblique=False, scales=(), max_features=100)
     assert 90 <= len(limited) <= 110
+    assert set(np.unique(detect_reference_features(reference, scales=()).view)) == {0, 1, 2, 3, 4}
+    with pytest.raises(ValueError, match="scales"):
+        detect_reference_features(reference, scales=(1.5,))
+
+
+def test_scaled_view_features_map_back_to_reference_positions(reference):
+    # A half-size copy of the reference: the 0.5 view's features, mapped back, sit where the
+    # copy's own features (scaled up) are, and they match it better than the full-size view.
+    h, w = reference.shape
+    small = cv2.resize(reference, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    cap = detect_capture_features(small, np.ones(small.shape, bool))
+    ref = detect_reference_features(reference, oblique=False, scales=(0.5,))
+    pairs = _ratio_matches(cap, ref)
+    truth = (cap.xy[pairs[:, 0]] + 0.5) * 2.0 - 0.5
+    err = np.linalg.norm(ref.xy[pairs[:, 1]] - truth, axis=1)
+    half = ref.view[pairs[:, 1]] == 5
+    assert half.sum() > 100 and half.mean() > 0.6
+    assert np.median(err[half]) < 0.3
+    scale_ratio = ref.scale[pairs[half, 1]] / cap.scale[pairs[half, 0]]
+    assert abs(np.median(scale_ratio) - 2.0) < 0.1
+
+
+def test_keypoints_have_no_upscaling_bias():
+    # A single dark disc at a known sub-pixel centre: its SIFT keypoint must be centred on it
+    # (OpenCV's default upscaling would put it about +1/4 px off in x and y).
+    yy, xx = np.mgrid[0:64, 0:64].astype(float)
+    errs = []
+    for cx, cy in ((31.3, 30.6), (30.0, 32.0), (32.7, 31.2)):
+        img = np.where((xx - cx) ** 2 + (yy - cy) ** 2 < 3.0 ** 2, 40.0, 220.0)
+        img = cv2.GaussianBlur(img, (0, 0), 1.0).astype(np.uint8)
+        f = detect_capture_features(img, np.ones(img.shape, bool))
+        k = np.argmin(np.linalg.norm(f.xy - [cx, cy], axis=1))
+        errs.append(f.xy[k] - [cx, cy])
+    assert np.abs(np.mean(errs, axis=0)).max() < 0.1
 
 
 def test_capture_features_only_inside_mask():

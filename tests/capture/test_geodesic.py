@@ -133,3 +133,20 @@ def test_bad_inputs():
         geodesic_midpoint(P, np.zeros((1, 2)), np.ones((1, 2)), samples_per_pixel=0)
     with pytest.raises(ValueError, match="all NaN"):
         pixel_footprint(np.full((5, 5, 3), np.nan))
+
+
+def test_chunked_integration_matches_one_pass(monkeypatch):
+    # geodesic_distance integrates the lines in chunks of samples; chunk boundaries must not
+    # change any distance or occlusion flag (step surface: some lines cross the jump).
+    import capture.geodesic as geo
+
+    pts = step_surface()
+    rng = np.random.default_rng(3)
+    c1 = rng.uniform([0, 0], [319, 239], (400, 2))
+    c2 = np.clip(c1 + rng.uniform(-40, 40, (400, 2)), 0, [319, 239])
+    d_one, occ_one = geodesic_distance(pts, c1, c2)
+    monkeypatch.setattr(geo, "_CHUNK_SAMPLES", 97)
+    d_chunk, occ_chunk = geodesic_distance(pts, c1, c2)
+    np.testing.assert_allclose(d_chunk, d_one, rtol=1e-12)
+    np.testing.assert_array_equal(occ_chunk, occ_one)
+    assert occ_one.any() and not occ_one.all()

@@ -119,7 +119,8 @@ def test_bad_inputs(fold):
 def test_growth_crosses_an_occluding_fold_with_stretch_constraint_only():
     # A Z-fold hides a band of cloth: across the fold g~ underestimates g, so the compression
     # constraint must be dropped there (§5.2).  Then one seed grows over both visible panels;
-    # keeping the compression bound (outer factor 1) stops the growth at the fold.
+    # keeping the compression bound (outer factor 1) stops the correct growth at the fold (a
+    # few wrong matches may still hop across; verification removes those).
     frame = make_frame("overhang", tilt_deg=0.0, seed=0)
     ref = detect_reference_features(frame.reference)
     cap = detect_capture_features(frame.image, frame.mask)
@@ -128,8 +129,10 @@ def test_growth_crosses_an_occluding_fold_with_stretch_constraint_only():
     for factor in (3.0, 1.0):
         m = seed_and_grow(cap, ref, frame.points, frame.mask,
                           metres_per_pixel=frame.metres_per_pixel, occluded_outer_factor=factor)
-        assert (_errors_mm(frame, m) < 2.0).mean() >= 0.95
+        good = _errors_mm(frame, m) < 2.0
+        assert good.mean() >= 0.95
         u = m.uv[:, 0] / U
-        spans[factor] = max(np.ptp(u[m.seed_group == g]) for g in np.unique(m.seed_group))
+        spans[factor] = max(np.ptp(u[good & (m.seed_group == g)])
+                            for g in np.unique(m.seed_group[good]))
     assert spans[3.0] > 0.9
     assert spans[1.0] < 0.5

@@ -7,7 +7,9 @@ import pytest
 
 from capture.features import detect_capture_features, detect_reference_features
 from capture.seed_and_grow import seed_and_grow
-from capture.verification import EdgeVotes, delaunay_edges, reject_seed_errors, verify
+from capture.verification import (
+    EdgeVotes, affine_residuals, delaunay_edges, reject_seed_errors, verify,
+)
 from tests.capture.match_fixtures import make_frame
 
 
@@ -88,3 +90,33 @@ def test_seed_error_stage_drops_whole_group_alone(matched):
     alive = reject_seed_errors(np.arange(len(m)), votes, 0.7)
     assert not np.isin(np.flatnonzero(region), alive).any()
     assert np.isin(np.flatnonzero(~region), alive).all()
+
+
+def test_affine_residuals_zero_on_affine_map():
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0, 100, (200, 2))
+    uv = xy @ np.array([[0.001, 0.0002], [-0.0003, 0.0009]]) + [0.1, 0.2]
+    res = affine_residuals(xy, uv, delaunay_edges(xy))
+    assert np.nanmax(res) < 1e-12
+    assert np.isfinite(res).mean() > 0.95
+
+
+def test_stage4_removes_displacements_the_length_votes_miss(matched):
+    # Shift 25 isolated good features by 3 mm in random directions.  The Eq. 5.3 edge-length
+    # votes (10 % + position_tol band on ~1 cm Delaunay edges) accept most of them; the local
+    # affine stage rejects them and keeps the good features.
+    frame, m, err = matched
+    rng = np.random.default_rng(2)
+    good_idx = np.flatnonzero(err < 1.0)
+    bad = np.zeros(len(m), bool)
+    bad[rng.choice(good_idx, 25, replace=False)] = True
+    ang = rng.uniform(0, 2 * np.pi, bad.sum())
+    uv = m.uv.copy()
+    uv[bad] += 0.003 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    planted = replace(m, uv=uv)
+    kw = dict(metres_per_pixel=frame.metres_per_pixel)
+    without = verify(planted, frame.points, max_affine_residual=None, **kw)
+    with_ = verify(planted, frame.points, **kw)
+    assert without[bad].mean() > 0.4
+    assert with_[bad].mean() <= 0.2
+    assert with_[~bad & (err < 1.0)].mean() >= 0.95
