@@ -92,12 +92,18 @@ def part_grad(steps, repeats, mode, jacobian):
     der = jax.jit(jax.grad(loss) if mode == "grad" else jax.jacfwd(loss))
     fwd(params).block_until_ready()
     jax.block_until_ready(der(params))
-    _, tf = _timed(lambda: fwd(params), repeats)
-    g, tg = _timed(lambda: der(params), repeats)
+    # Forward and derivative runs alternate, so that both see the same (shared, noisy) machine
+    # load; the ratio is the median of the per-pair ratios.
+    tf, tg = [], []
+    for _ in range(repeats):
+        tf += _timed(lambda: fwd(params), 1)[1]
+        g, t = _timed(lambda: der(params), 1)
+        tg += t
     leaves = [float(v) for v in jax.tree_util.tree_leaves(g)]
-    return {"forward_s_median": float(np.median(tf)), f"{mode}_s_median": float(np.median(tg)),
-            "ratio": float(np.median(tg) / np.median(tf)), "all_finite": bool(np.all(np.isfinite(leaves))),
-            "steps": steps}
+    return {"forward_s": tf, f"{mode}_s": tg, "forward_s_median": float(np.median(tf)),
+            f"{mode}_s_median": float(np.median(tg)),
+            "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
+            "all_finite": bool(np.all(np.isfinite(leaves))), "steps": steps}
 
 
 def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):
