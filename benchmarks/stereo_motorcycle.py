@@ -11,6 +11,8 @@ whole pixels as the thesis' system was, it reports:
 * raw: the matcher's output, holes (NaN) counted as errors;
 * filled: after ``capture.hole_fill.fill_holes`` over the whole image (thesis §4.1);
 * filled + subpixel: then ``capture.subpixel.subpixel_refine`` with delta = 1 px (thesis §4.2);
+* rejected + filled + subpixel: ``capture.subpixel.reject_outliers`` first (not in the thesis; the
+  capture pipeline's default);
 * for reference SGBM with OpenCV's own 1/16-px estimate, raw and filled.
 
 Metrics over pixels with known ground truth: bad-2.0 and bad-0.5 (fraction with |d - gt| above
@@ -31,7 +33,7 @@ import numpy as np
 from capture.atomic import write_figure
 from capture.hole_fill import fill_holes
 from capture.stereo import compute_disparity
-from capture.subpixel import subpixel_refine
+from capture.subpixel import reject_outliers, subpixel_refine
 
 
 def load_motorcycle():
@@ -120,6 +122,9 @@ def main(argv=None) -> None:
             refined = subpixel_refine(filled, region, delta=1.0)
             record(f"{label} filled + subpixel", refined, time.perf_counter() - t0)
             panels.append((f"{label} filled + subpixel", refined))
+            t0 = time.perf_counter()
+            refined = subpixel_refine(fill_holes(reject_outliers(d, region), region), region, delta=1.0)
+            record(f"{label} rejected + filled + subpixel", refined, time.perf_counter() - t0)
         else:
             panels.append((f"{label} filled", filled))
     path = f"{args.out}/stereo_motorcycle.png"

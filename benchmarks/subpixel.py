@@ -10,19 +10,28 @@ pixels and refined with ``capture.subpixel.subpixel_refine``. Reports, per size:
 
 Writes ``<out>/subpixel.png`` (error maps and a cross-section in the style of thesis Fig. 4.4).
 
+``--frame`` instead times the pipeline's repair stages on one synthetic 1024x768 frame of the
+corner-lift sequence (capture.synth, made once under ``<out>/subpixel_frame``): hole fill (§4.1)
+and sub-pixel (§4.2), without and with ``capture.subpixel.reject_outliers`` first, medians of
+``--repeats`` runs after one warm-up run (jit compilation), the disparity RMS vs the ground truth
+before and after, and the objective gap to a tight solve (tol 1e-9).
+
     python -m benchmarks.subpixel [--sizes 128 256] [--repeats 5] [--lsq-repeats 3] [--lsq-repeats-large 1]
                                 [--out results/benchmarks]
+    python -m benchmarks.subpixel --frame [--repeats 5] [--out results/benchmarks]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
 from capture.atomic import write_figure
-from capture.subpixel import objective, subpixel_refine
+from capture.hole_fill import fill_holes
+from capture.subpixel import objective, reject_outliers, subpixel_refine
 
 
 def smooth_surface(n: int) -> np.ndarray:
@@ -73,6 +82,51 @@ def plot(path, truth, q, refined):
     write_figure(path, fig, dpi=110)
 
 
+def synthetic_frame(out: Path):
+    """(raw integer disparity, cloth mask, true disparity) of frame 0 of a 1024x768 corner-lift capture."""
+    from capture.evaluate import read_ground_truth
+    from capture.folder import load_capture, read_frame
+    from capture.run import CaptureRun, RunOptions
+    from capture.stereo import cloth_mask, compute_disparity, rectify_images
+    from capture.synth.scene import make_synthetic_capture
+
+    folder = out / "subpixel_frame"
+    if not (folder / "ground_truth.npz").is_file():
+        make_synthetic_capture(folder, motion="corner", frames=1, size=(1024, 768), progress=False)
+    cap = load_capture(folder)
+    run = CaptureRun(cap, RunOptions())
+    ref, other = rectify_images(run.rect, *read_frame(cap, 0)[:2])
+    raw = compute_disparity(ref, other, integer=True, **run.stereo_kwargs).astype(np.float64)
+    mask = cloth_mask(ref, raw, rect_background=run.rect_background)
+    return raw, mask, read_ground_truth(folder)["disparity"][0].astype(np.float64)
+
+
+def frame_benchmark(out: Path, repeats: int) -> None:
+    raw, mask, truth = synthetic_frame(out)
+    known = mask & np.isfinite(truth)
+    print(f"1024x768 corner-lift frame 0: {int(mask.sum())} cloth pixels, raw coverage "
+          f"{np.isfinite(raw[mask]).mean():.1%}, raw RMS {rms((raw - truth)[known & np.isfinite(raw)]):.4f} px")
+    print("repair            fill_s  subpixel_s (medians)  RMS filled  RMS after  (raw-valid after)  objective gap  "
+          "fine-level iterations")
+    for name, first in (("fill", lambda: raw), ("reject+fill", lambda: reject_outliers(raw, mask))):
+        subpixel_refine(fill_holes(first(), mask), mask)        # warm-up: jit compilation
+        fill_t, sub_t = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            filled = fill_holes(first(), mask)
+            t1 = time.perf_counter()
+            stats = []
+            refined = subpixel_refine(filled, mask, stats=stats)
+            fill_t.append(t1 - t0)
+            sub_t.append(time.perf_counter() - t1)
+        tight = subpixel_refine(filled, mask, tol=1e-9, max_iter=30000)
+        f, f_tight = objective(refined, mask), objective(tight, mask)
+        print(f"{name:16s}  {np.median(fill_t):6.3f}  {np.median(sub_t):10.3f}            "
+              f"{rms((filled - truth)[known]):10.4f}  {rms((refined - truth)[known]):9.4f}  "
+              f"{rms((refined - truth)[known & np.isfinite(raw)]):17.4f}  {(f - f_tight) / f_tight:+13.2e}  "
+              f"{stats[-1]['iterations']}   (subpixel runs: {', '.join(f'{t:.2f}' for t in sub_t)})", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
@@ -80,7 +134,11 @@ def main(argv=None) -> None:
     ap.add_argument("--lsq-repeats", type=int, default=3, help="lsq_linear runs for sizes <= 128; 0 skips it")
     ap.add_argument("--lsq-repeats-large", type=int, default=1, help="lsq_linear runs for sizes > 128 (minutes each)")
     ap.add_argument("--out", default="results/benchmarks")
+    ap.add_argument("--frame", action="store_true", help="time hole fill + sub-pixel on a synthetic 1024x768 frame")
     args = ap.parse_args(argv)
+    if args.frame:
+        frame_benchmark(Path(args.out), args.repeats)
+        return
 
     print("size  method      wall_s  cpu_s (medians)  runs  objective     RMS_all  RMS_interior  max|dI|")
     png = f"{args.out}/subpixel.png"

@@ -36,7 +36,7 @@ from capture.hole_fill import fill_holes
 from capture.parameterise import parameterise
 from capture.seed_and_grow import seed_and_grow
 from capture.stereo import cloth_mask, compute_disparity, disparity_to_points, rectify, rectify_images
-from capture.subpixel import subpixel_refine
+from capture.subpixel import reject_outliers, subpixel_refine
 from capture.tables import write_tables
 from capture.verification import verify
 
@@ -59,8 +59,11 @@ class RunOptions:
     optimisation (min ‖∇²(I+ΔI)‖², |ΔI| ≤ ½); "opencv" keeps the matcher's own 1/16-px
     disparities and only fills holes. On 1024×768 synthetic captures the §4.2 step raised the
     disparity RMS from 0.21 to 0.31 px (SAD's ±1 px outliers break its "correctly rounded"
-    premise) and took 100–190 s per frame; on 320×240 captures "opencv" lost frames in matching.
-    Neither is uniformly better yet, so the thesis method stays the default."""
+    premise); on 320×240 captures "opencv" lost frames in matching. Neither is uniformly better
+    yet, so the thesis method stays the default.
+    reject_outliers: with subpixel "thesis", first treat integer disparities that differ from their
+    15×15 median by a whole pixel as holes (capture.subpixel.reject_outliers, an addition to the
+    thesis; on a 1024×768 synthetic frame it cut the repaired RMS from 0.32 to 0.19 px)."""
 
     method: str = "sad"
     interp: str = "geodesic"
@@ -69,6 +72,7 @@ class RunOptions:
     num_disparities: int | None = None
     block_size: int | None = None
     min_cloth_pixels: int | None = None
+    reject_outliers: bool = True
 
     def signature(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -131,7 +135,8 @@ class CaptureRun:
         if mask.sum() < self.min_cloth:
             raise FrameError(f"{ref_file}: no cloth found (cloth mask has {int(mask.sum())} pixels, "
                              f"fewer than {self.min_cloth})")
-        filled = tm("hole_fill", fill_holes, raw, mask)
+        filled = tm("hole_fill", lambda: fill_holes(  # outlier rejection is timed with the fill
+            reject_outliers(raw, mask) if thesis and self.options.reject_outliers else raw, mask))
         disp = tm("subpixel", subpixel_refine, filled, mask) if thesis else filled
         points = tm("points", disparity_to_points, disp, self.rect)
         feats = tm("features", detect_capture_features, rect_ref, mask)

@@ -94,3 +94,63 @@ def test_bad_inputs_raise_clear_errors():
         subpixel_refine(d, region, method="newton")
     with pytest.raises(ValueError, match="disparity"):
         subpixel_refine(np.zeros(10), np.ones(10, bool))
+
+
+def test_stats_report_levels_and_tol_controls_accuracy():
+    n = 64
+    q = np.round(smooth_surface(n))
+    region = np.ones((n, n), bool)
+    loose, tight = [], []
+    a = subpixel_refine(q, region, tol=1e-2, stats=loose)
+    b = subpixel_refine(q, region, tol=1e-9, max_iter=20000, stats=tight)
+    assert [s["pixels"] for s in loose] == [256, 1024, 4096]  # coarsest first, 2x2 blocks
+    assert all(s["iterations"] <= 3000 for s in loose)
+    assert sum(s["iterations"] for s in tight) > sum(s["iterations"] for s in loose)
+    assert objective(b, region) < objective(a, region)
+
+
+def test_coarse_bounds_intersect_children_boxes():
+    from capture.subpixel import _coarsen_bounds
+
+    valid = np.ones((2, 4), bool)
+    valid[1, 3] = False
+    d = np.array([[10.0, 10.0, 10.0, 12.0], [9.0, 10.0, 10.0, 0.0]])
+    lo_c, hi_c, vc = _coarsen_bounds(d - 0.5, d + 0.5, valid)
+    assert vc.tolist() == [[True, True]]
+    # left block: one pixel a step lower pins the block to the mid-level 9.5
+    assert lo_c[0, 0] == hi_c[0, 0] == 9.5
+    # right block: a two-step jump leaves no common value; the mean box is used (invalid pixel ignored)
+    np.testing.assert_allclose([lo_c[0, 1], hi_c[0, 1]], [32 / 3 - 0.5, 32 / 3 + 0.5])
+
+
+def test_reject_outliers_marks_whole_step_errors_only():
+    from capture.subpixel import reject_outliers
+
+    h, w = 60, 80
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.round(30.05 + 0.3 * x + 0.2 * y)  # a sloped, correctly rounded surface (no ties): nothing to reject
+    region = np.ones((h, w), bool)
+    region[:, 70:] = False
+    d[20, 25] = np.nan
+    inner = np.zeros((h, w), bool)
+    inner[8:-8, 8:62] = True  # the median's flat edge extension loses slope pixels near the edges
+    np.testing.assert_array_equal(np.isnan(reject_outliers(d, region))[inner], np.isnan(d)[inner])
+    assert np.isnan(reject_outliers(d, region)[~region]).all()
+    # A flat surface (as frame 0 of the synthetic corner lift) with whole-step errors: exactly those go.
+    bad = np.where(region, 40.0, np.nan)
+    bad[30, 40] += 1.0  # isolated +1
+    bad[10:13, 20:23] -= 1.0  # a 3x3 patch of -1
+    bad[50, 60] += 3.0
+    bad[2, 3] -= 1.0  # at the image corner
+    out = reject_outliers(bad, region)
+    wrong = np.zeros((h, w), bool)
+    wrong[30, 40] = wrong[50, 60] = wrong[2, 3] = True
+    wrong[10:13, 20:23] = True
+    np.testing.assert_array_equal(np.isnan(out), wrong | ~region)
+    np.testing.assert_array_equal(out[~np.isnan(out)], bad[~np.isnan(out)])
+    # a 3x3 window cannot outvote a 3x3 patch
+    assert np.isfinite(reject_outliers(bad, region, size=3)[11, 21])
+    # non-integer input takes the generic median path and gives the same answer here
+    np.testing.assert_array_equal(np.isnan(reject_outliers(bad + 0.25, region)), np.isnan(out))
+    with pytest.raises(ValueError, match="size"):
+        reject_outliers(bad, region, size=4)
