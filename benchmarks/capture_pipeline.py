@@ -1,7 +1,8 @@
 """Thesis-like capture benchmark: synthetic capture -> capture.run -> capture.evaluate.
 
 python -m benchmarks.capture_pipeline [--frames 20] [--size 1024x768] [--fall-frames 8] [--skip-fall] [--skip-corner]
-                                      [--method sad] [--interp geodesic] [--out results/capture_pipeline]
+                                      [--method sad] [--interp geodesic] [--subpixel thesis] [--reject-outliers]
+                                      [--out results/capture_pipeline]
 
 Sequence 1 (thesis ch. 6 main dataset): the 63 x 67 cm cloth, ~240k pixels of a 1024 x 768 view,
 one corner drawn up over ``--frames`` frames.  Sequence 2 (Fig 6.3): the cloth falls pivoting about a
@@ -88,10 +89,13 @@ def main(argv=None) -> None:
     p.add_argument("--skip-corner", action="store_true")
     p.add_argument("--method", choices=("sad", "sgbm"), default="sad")
     p.add_argument("--interp", choices=("geodesic", "capture_space"), default="geodesic")
+    p.add_argument("--subpixel", choices=("thesis", "opencv"), default="thesis")
+    p.add_argument("--reject-outliers", action="store_true")
     p.add_argument("--out", default="results/capture_pipeline")
     a = p.parse_args(argv)
     out = Path(a.out)
-    opts = RunOptions(method=a.method, interp=a.interp)
+    opts = RunOptions(method=a.method, interp=a.interp, subpixel=a.subpixel,
+                      reject_outliers=a.reject_outliers)
     results = []
     if not a.skip_corner:
         results.append(sequence("corner", out, motion="corner", frames=a.frames, size=a.size, blur=False,

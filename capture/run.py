@@ -58,12 +58,16 @@ class RunOptions:
     subpixel: "thesis" (default) rounds to whole pixels, fills holes (§4.1) and runs the §4.2
     optimisation (min ‖∇²(I+ΔI)‖², |ΔI| ≤ ½); "opencv" keeps the matcher's own 1/16-px
     disparities and only fills holes. On 1024×768 synthetic captures the §4.2 step raised the
-    disparity RMS from 0.21 to 0.31 px (SAD's ±1 px outliers break its "correctly rounded"
-    premise); on 320×240 captures "opencv" lost frames in matching. Neither is uniformly better
-    yet, so the thesis method stays the default.
+    disparity RMS from 0.22 to 0.32 px (SAD's ±1 px outliers break its "correctly rounded"
+    premise; see reject_outliers); on 320×240 captures "opencv" lost frames in matching. Neither
+    is uniformly better yet, so the thesis method stays the default.
     reject_outliers: with subpixel "thesis", first treat integer disparities that differ from their
     15×15 median by a whole pixel as holes (capture.subpixel.reject_outliers, an addition to the
-    thesis; on a 1024×768 synthetic frame it cut the repaired RMS from 0.32 to 0.19 px)."""
+    thesis). Off by default, so that the default is the thesis' pipeline. Measured with
+    ``python -m benchmarks.capture_pipeline --frames 20 --skip-fall`` (1024×768 corner lift):
+    without it 4.51 s/frame, repaired disparity RMS 0.316 px, dense (u,v) RMS 0.88 mm, 59.0 %
+    of detected features verified; with it 5.78 s/frame, 0.275 px, 0.62 mm, 63.7 %. On the
+    Middlebury Motorcycle pair it makes bad-0.5 worse (benchmarks.stereo_motorcycle)."""
 
     method: str = "sad"
     interp: str = "geodesic"
@@ -72,7 +76,7 @@ class RunOptions:
     num_disparities: int | None = None
     block_size: int | None = None
     min_cloth_pixels: int | None = None
-    reject_outliers: bool = True
+    reject_outliers: bool = False
 
     def signature(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -244,10 +248,13 @@ def main(argv=None) -> int:
     p.add_argument("--min-disparity", type=int)
     p.add_argument("--num-disparities", type=int, help="multiple of 16")
     p.add_argument("--block-size", type=int)
+    p.add_argument("--reject-outliers", action="store_true",
+                   help="before §4.2, refill whole-pixel disparity outliers (an addition to the thesis)")
     p.add_argument("--no-diagnostics", action="store_true", help="skip the PNGs")
     a = p.parse_args(argv)
     opts = RunOptions(method=a.method, interp=a.interp, subpixel=a.subpixel, min_disparity=a.min_disparity,
-                      num_disparities=a.num_disparities, block_size=a.block_size)
+                      num_disparities=a.num_disparities, block_size=a.block_size,
+                      reject_outliers=a.reject_outliers)
     try:
         report = run_capture(a.source, a.out, opts, diagnostics=not a.no_diagnostics)
     except (FileNotFoundError, ValueError) as exc:
