@@ -224,8 +224,6 @@ class _Matcher:
             return []
         nb, inner, outer = nb[live], self.nb_inner[lo:hi][live], self.nb_outer[lo:hi][live]
         p_rs = self.ref.xy[self.match[cs]]
-        # Neighbours across an occlusion have much wider rings; search them separately so the
-        # common case queries only the compression-bounded disc.
         # Split by ring size so each reference query covers little more than its rings: the
         # near and far halves of N(c_s), and (rare) the much wider rings across occlusions.
         wide = outer > self.wide_outer
