@@ -144,9 +144,10 @@ def _edge_weights(valid: np.ndarray) -> np.ndarray:
     return w
 
 
-def _lap_np(y: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """A y on the dense grid (0 at invalid pixels), float64 numpy."""
-    p = np.pad(y, 1)
+def _lap(y, w, xp=np):
+    """A y on the dense grid (0 at invalid pixels), ``w`` from :func:`_edge_weights`; ``xp`` is
+    numpy (float64, outside the solver) or jax.numpy (inside the compiled iterations)."""
+    p = xp.pad(y, 1)
     return (w[0] * (p[1:-1, 2:] - y) + w[1] * (p[1:-1, :-2] - y)
             + w[2] * (p[2:, 1:-1] - y) + w[3] * (p[:-2, 1:-1] - y))
 
@@ -163,9 +164,7 @@ def _fista_level_fn():
     import jax.numpy as jnp
 
     def lap(y, w):
-        p = jnp.pad(y, 1)
-        return (w[0] * (p[1:-1, 2:] - y) + w[1] * (p[1:-1, :-2] - y)
-                + w[2] * (p[2:, 1:-1] - y) + w[3] * (p[:-2, 1:-1] - y))
+        return _lap(y, w, jnp)
 
     @jax.jit
     def level(x0, r0, w, lo, hi, max_iter, tol):
@@ -261,7 +260,7 @@ def _solve_fista(lo, hi, valid, max_iter, tol, min_size, stats):
         return np.pad(a, [(0, 0)] * (a.ndim - 2) + [(0, shape[0] - h), (0, shape[1] - w)])
 
     wts = _edge_weights(valid)
-    r0 = _lap_np(mid, wts)          # A (mid) in float64; the solver then works on the small correction x
+    r0 = _lap(mid, wts)          # A (mid) in float64; the solver then works on the small correction x
     level = _fista_level_fn()
     x, k = level(*(jnp.asarray(pad(a), dtype) for a in (x0, r0, wts, -half, half)),
                  int(max_iter), jnp.asarray(tol, dtype))
