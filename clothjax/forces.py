@@ -157,18 +157,42 @@ def _curvature(tf: TriangleFactors, jacobian):
     return tf.s * C_u / tf.wu_len, tf.s * C_v / tf.wv_len, tf.s * C_s
 
 
+class _TriangleCoefficients(NamedTuple):
+    """Per-triangle scalars of the element matrix k_w·(−∂f/∂x) + d_w·(−∂f/∂v): stretch
+    M_w = outer_w ŵŵᵀ + eye_w I (w = u, v), shear g gᵀ weight ``g`` and curvature weight
+    ``s`` (times cu cvᵀ + cv cuᵀ), drag weight ``drag`` (times n̂n̂ᵀ for every vertex pair)."""
+
+    outer_u: jax.Array
+    eye_u: jax.Array
+    outer_v: jax.Array
+    eye_v: jax.Array
+    g: jax.Array
+    s: jax.Array
+    drag: jax.Array
+
+
+def _triangle_coefficients(tf: TriangleFactors, params, k_weight, d_weight, jacobian):
+    """The scalars shared by :func:`triangle_blocks` and :func:`element_product`:
+    k_w·k_st[s² ŵŵᵀ + s C (I − ŵŵᵀ)/‖w‖] + d_w·d_st s² ŵŵᵀ per stretch direction (kc = s C/‖w‖),
+    (k_w k_sh + d_w d_sh) g gᵀ + k_w k_sh s C_s (cu cvᵀ + cv cuᵀ) ⊗ I for shear, d_w k_a a/9 n̂n̂ᵀ."""
+    ku, kv, ks = _curvature(tf, jacobian)
+    s2 = tf.s * tf.s
+    outer = lambda kc: k_weight * params.k_stretch * (s2 - kc) + d_weight * params.d_stretch * s2
+    return _TriangleCoefficients(
+        outer_u=outer(ku), eye_u=k_weight * params.k_stretch * ku,
+        outer_v=outer(kv), eye_v=k_weight * params.k_stretch * kv,
+        g=k_weight * params.k_shear + d_weight * params.d_shear, s=k_weight * params.k_shear * ks,
+        drag=d_weight * params.k_drag * tf.area / 9.0)
+
+
 def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
     """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v), as nested lists ``[i][j]`` of
     ``(3, 3, *batch)`` blocks, of stretch, shear, their damping and drag (drag enters with ``d_weight``);
     ``jacobian`` as in the module docstring."""
     _check_jacobian(jacobian)
-    s = tf.s
-    ku, kv, ks = _curvature(tf, jacobian)
+    c = _triangle_coefficients(tf, params, k_weight, d_weight, jacobian)
 
-    def stretch_matrix(w_hat, kc):
-        # k_w·k_st[s² ŵŵᵀ + s C (I − ŵŵᵀ)/‖w‖] + d_w·d_st s² ŵŵᵀ, kc = s C/‖w‖
-        c_outer = k_weight * params.k_stretch * (s * s - kc) + d_weight * params.d_stretch * s * s
-        c_eye = k_weight * params.k_stretch * kc
+    def stretch_matrix(w_hat, c_outer, c_eye):
         w = jnp.unstack(w_hat)
         return [[c_outer * w[a] * w[b] + (c_eye if a == b else 0.0) for b in range(3)] for a in range(3)]
 
@@ -176,18 +200,15 @@ def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian
     # pair (no broadcasting over the small vertex/component axes, no indexing into stacked
     # arrays): reverse mode then transposes blocks and assembly into stacks and
     # element-wise products, not into zero-padded full-size cotangents and reductions.
-    Mu = stretch_matrix(tf.wu_hat, ku)
-    Mv = stretch_matrix(tf.wv_hat, kv)
-    c_g = k_weight * params.k_shear + d_weight * params.d_shear
-    c_s = k_weight * params.k_shear * ks
+    Mu = stretch_matrix(tf.wu_hat, c.outer_u, c.eye_u)
+    Mv = stretch_matrix(tf.wv_hat, c.outer_v, c.eye_v)
     nh = jnp.unstack(tf.n_hat)
-    c_d = d_weight * params.k_drag * tf.area / 9.0
-    drag = [[c_d * nh[a] * nh[b] for b in range(3)] for a in range(3)]
+    drag = [[c.drag * nh[a] * nh[b] for b in range(3)] for a in range(3)]
     cu, cv, g = jnp.unstack(tf.cu), jnp.unstack(tf.cv), _unstack2(tf.g)
 
     def block(i, j):
-        uu, vv, uv = cu[i] * cu[j], cv[i] * cv[j], c_s * (cu[i] * cv[j] + cv[i] * cu[j])
-        return _stack33([[uu * Mu[a][b] + vv * Mv[a][b] + c_g * g[i][a] * g[j][b] + drag[a][b]
+        uu, vv, uv = cu[i] * cu[j], cv[i] * cv[j], c.s * (cu[i] * cv[j] + cv[i] * cu[j])
+        return _stack33([[uu * Mu[a][b] + vv * Mv[a][b] + c.g * g[i][a] * g[j][b] + drag[a][b]
                           + (uv if a == b else 0.0) for b in range(3)] for a in range(3)])
 
     return [[block(i, j) for j in range(3)] for i in range(3)]
@@ -244,15 +265,19 @@ def bend_factors(X, *, hessian: bool = True) -> BendFactors:
     return BendFactors(theta=dihedral_angle(X), grad=grad, hess=Hs)
 
 
+def _bend_coefficients(bf: BendFactors, params, k_weight, d_weight):
+    """Weights of ∇θ∇θᵀ (k_w k_b + d_w d_b) and of ∇²θ (k_w k_b θ) in the bend element matrix."""
+    return k_weight * params.k_bend + d_weight * params.d_bend, k_weight * params.k_bend * bf.theta
+
+
 def bend_blocks(bf: BendFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
     """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v), as nested lists ``[v][w]`` of
     ``(3, 3, *batch)`` blocks, of bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ (the θ∇²θ term is dropped
     when ``jacobian="projected"``)."""
     _check_jacobian(jacobian)
-    c_g = k_weight * params.k_bend + d_weight * params.d_bend
+    c_g, c_h = _bend_coefficients(bf, params, k_weight, d_weight)
     g = _unstack2(bf.grad)
     cg = [[c_g * g[v][a] for a in range(3)] for v in range(4)]
-    c_h = k_weight * params.k_bend * bf.theta
     H = None if jacobian == "projected" else [jnp.unstack(h, axis=1) for h in jnp.unstack(bf.hess)]
 
     def block(v, w):
@@ -279,7 +304,7 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
         triangle: (M u)_i = cu_i M_u ū_u + cv_i M_v ū_v + c_g g_i (Σ_j g_j·u_j)
                             + c_s (cu_i ū_v + cv_i ū_u) + c_d n̂ (n̂·Σ_j u_j),
                   ū_u = Σ_j cu_j u_j, ū_v = Σ_j cv_j u_j,
-                  M_u w = c_outer ŵ_u (ŵ_u·w) + c_eye w   (constants as in triangle_blocks)
+                  M_u w = c_outer ŵ_u (ŵ_u·w) + c_eye w   (constants: _triangle_coefficients)
         bend:     (M u)_v = c_g ∇θ_v (∇θ·u) + k_weight k_b θ Σ_w ∇²θ_vw u_w   (exact only),
 
     so the product costs O(m) per element instead of O(m²). ``layouts`` is the model's
@@ -288,29 +313,25 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
     n = u.shape[0]
     TL, BL = layouts
     U = lay.gather(TL, u)
-    ku, kv, ks = _curvature(tf, jacobian)
+    c = _triangle_coefficients(tf, params, k_weight, d_weight, jacobian)
     ubar_u = sum(tf.cu[i] * U[i] for i in range(3))
     ubar_v = sum(tf.cv[i] * U[i] for i in range(3))
-    s2 = tf.s * tf.s
 
-    def stretch_apply(w_hat, kc, w):
-        c_outer = k_weight * params.k_stretch * (s2 - kc) + d_weight * params.d_stretch * s2
-        return c_outer * vec3.dot(w_hat, w) * w_hat + k_weight * params.k_stretch * kc * w
+    def stretch_apply(w_hat, c_outer, c_eye, w):
+        return c_outer * vec3.dot(w_hat, w) * w_hat + c_eye * w
 
-    Mu_u, Mv_v = stretch_apply(tf.wu_hat, ku, ubar_u), stretch_apply(tf.wv_hat, kv, ubar_v)
-    gu = (k_weight * params.k_shear + d_weight * params.d_shear) * _contract(tf.g, U)
-    cs = k_weight * params.k_shear * ks
-    c_d = d_weight * params.k_drag * tf.area / 9.0
-    drag = c_d * vec3.dot(tf.n_hat, U[0] + U[1] + U[2]) * tf.n_hat
-    y_tri = (tf.cu[:, None] * (Mu_u + cs * ubar_v)[None] + tf.cv[:, None] * (Mv_v + cs * ubar_u)[None]
+    Mu_u = stretch_apply(tf.wu_hat, c.outer_u, c.eye_u, ubar_u)
+    Mv_v = stretch_apply(tf.wv_hat, c.outer_v, c.eye_v, ubar_v)
+    gu = c.g * _contract(tf.g, U)
+    drag = c.drag * vec3.dot(tf.n_hat, U[0] + U[1] + U[2]) * tf.n_hat
+    y_tri = (tf.cu[:, None] * (Mu_u + c.s * ubar_v)[None] + tf.cv[:, None] * (Mv_v + c.s * ubar_u)[None]
              + gu * tf.g + drag[None])
     Ub = lay.gather(BL, u)
-    c_g = k_weight * params.k_bend + d_weight * params.d_bend
+    c_g, c_h = _bend_coefficients(bf, params, k_weight, d_weight)
     y_bend = c_g * _contract(bf.grad, Ub) * bf.grad
     if jacobian == "exact":
         H = bf.hess
-        y_bend = y_bend + k_weight * params.k_bend * bf.theta * sum(
-            H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
+        y_bend = y_bend + c_h * sum(H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
     return lay.scatter(TL, lay.mask(TL, y_tri), n) + lay.scatter(BL, lay.mask(BL, y_bend), n)
 
 

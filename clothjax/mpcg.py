@@ -146,7 +146,7 @@ def _solve(offsets, options, product_fn, cols, diag_k, blocks, b, z, S9, P9, gue
 @_solve.defjvp
 def _solve_jvp(offsets, options, product_fn, primals, tangents):
     cols, diag_k, blocks, b, z, S9, P9, guess, product_args = primals
-    d_blocks, db, dz = tangents[2:5]
+    _, _, d_blocks, db, dz, _, _, _, d_product_args = tangents
     dv, info = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
@@ -157,7 +157,7 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     else:
         # dA·Δv from the matrix-free product's own tangent: cheaper than the tangent of the
         # assembled blocks, and its transpose never touches the block assembly.
-        dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (tangents[8],))[1]
+        dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (d_product_args,))[1]
     t_rhs = filt(db - A(dz) - dA_dv)
 
     def solve(o, r):
