@@ -45,10 +45,22 @@ class SurfaceMap:
     footprint: float
 
 
-def _check_points(points) -> np.ndarray:
+def _check_map(points) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 3 or points.shape[2] != 3:
         raise ValueError(f"points: expected a (H, W, 3) points map, got shape {points.shape}")
+    return points
+
+
+def grid_shape(points) -> tuple[int, int]:
+    """(H, W) of a (H, W, 3) points map (validated) or of a SurfaceMap."""
+    if isinstance(points, SurfaceMap):
+        return points.shape
+    return _check_map(points).shape[:2]
+
+
+def _check_points(points) -> np.ndarray:
+    points = _check_map(points)
     if points.shape[0] < 2 or points.shape[1] < 2:
         raise ValueError(f"points: map {points.shape} is too small (need at least 2x2)")
     return points

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
-from capture.geodesic import DEFAULT_JUMP_FACTOR, geodesic_midpoint, prepare_surface
+from capture.geodesic import DEFAULT_JUMP_FACTOR, geodesic_midpoint, grid_shape, prepare_surface
 
 METHODS = ("geodesic", "capture_space")
 
@@ -84,12 +84,10 @@ def _check(cap_xy, uv, points, mask, method):
                          f"got {uv.shape}")
     if not (np.isfinite(cap_xy).all() and np.isfinite(uv).all()):
         raise ValueError("cap_xy, uv: must be finite")
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 3 or points.shape[2] != 3:
-        raise ValueError(f"points: expected a (H, W, 3) points map, got shape {points.shape}")
+    shape = grid_shape(points)
     mask = np.asarray(mask)
-    if mask.shape != points.shape[:2] or mask.dtype != bool:
-        raise ValueError(f"mask: expected a bool array of shape {points.shape[:2]}, "
+    if mask.shape != shape or mask.dtype != bool:
+        raise ValueError(f"mask: expected a bool array of shape {shape}, "
                          f"got {mask.dtype} {mask.shape}")
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
@@ -147,7 +145,7 @@ def parameterise(cap_xy, uv, points, mask, *, method: str = "geodesic", max_dept
 
     cap_xy: (N, 2) capture-grid pixel coords of verified features.
     uv:     (N, 2) their (u, v), metres.
-    points: (H, W, 3) world metres, NaN where unknown (shapes the geodesic midpoints).
+    points: (H, W, 3) world metres, NaN where unknown, or its SurfaceMap (shapes the geodesic midpoints).
     mask:   (H, W) bool cloth mask; only these pixels get (u, v).
     method: "geodesic" (recursive split at geodesic midpoints) or "capture_space" (plain
             barycentric interpolation in capture space).

@@ -32,6 +32,7 @@ from capture import outputs
 from capture.diagnostics import write_frame_diagnostics
 from capture.features import detect_capture_features, detect_reference_features
 from capture.folder import CaptureFolder, load_capture, read_background, read_frame
+from capture.geodesic import prepare_surface
 from capture.hole_fill import fill_holes
 from capture.parameterise import parameterise
 from capture.seed_and_grow import seed_and_grow
@@ -142,15 +143,15 @@ class CaptureRun:
         filled = tm("hole_fill", lambda: fill_holes(  # outlier rejection is timed with the fill
             reject_outliers(raw, mask) if thesis and self.options.reject_outliers else raw, mask))
         disp = tm("subpixel", subpixel_refine, filled, mask) if thesis else filled
-        points = tm("points", disparity_to_points, disp, self.rect)
+        points, surface = tm("points", _points_and_surface, disp, self.rect)
         feats = tm("features", detect_capture_features, rect_ref, mask)
-        matches = tm("matching", seed_and_grow, feats, self.reference_features, points, mask, metres_per_pixel=mpp)
-        keep = tm("verification", verify, matches, points, metres_per_pixel=mpp) if len(matches) else np.zeros(0, bool)
+        matches = tm("matching", seed_and_grow, feats, self.reference_features, surface, mask, metres_per_pixel=mpp)
+        keep = tm("verification", verify, matches, surface, metres_per_pixel=mpp) if len(matches) else np.zeros(0, bool)
         good = matches.subset(keep)
         if len(good) < MIN_VERIFIED:
             raise FrameError(f"{ref_file}: only {len(good)} verified features ({len(feats)} detected, "
                              f"{len(matches)} matched); cannot parameterise")
-        uv = tm("parameterisation", parameterise, good.cap_xy, good.uv, points, mask, method=self.options.interp)
+        uv = tm("parameterisation", parameterise, good.cap_xy, good.uv, surface, mask, method=self.options.interp)
         counts = {"visible_area": int(mask.sum()), "initial": len(feats), "matched": len(matches),
                   "verified": len(good)}
         rec = outputs.frame_record(
@@ -161,6 +162,12 @@ class CaptureRun:
         diag = {"image": rect_ref, "raw_disparity": raw, "disparity": disp, "mask": mask, "uv": uv,
                 "matched_uv": matches.uv, "verified_uv": good.uv}
         return rec, diag
+
+
+def _points_and_surface(disparity, rect):
+    """The points map and its SurfaceMap, prepared once for the three geodesic stages."""
+    points = disparity_to_points(disparity, rect)
+    return points, prepare_surface(points)
 
 
 def frame_path(out: Path, number: int) -> Path:

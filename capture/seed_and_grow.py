@@ -56,7 +56,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from capture.features import Features
-from capture.geodesic import geodesic_distance, prepare_surface, sample_points
+from capture.geodesic import geodesic_distance, grid_shape, prepare_surface, sample_points
 
 UNKNOWN, MATCHED, REJECTED = 0, 1, 2
 
@@ -99,13 +99,11 @@ def _check_features(f, name: str) -> None:
 
 
 def check_frame(points, mask) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a points map (H, W, 3) and mask (H, W) bool of the same grid."""
-    points = np.asarray(points, dtype=np.float64)
+    """Validate a points map (H, W, 3) or SurfaceMap and a mask (H, W) bool of the same grid."""
+    shape = grid_shape(points)
     mask = np.asarray(mask)
-    if points.ndim != 3 or points.shape[2] != 3:
-        raise ValueError(f"points: expected a (H, W, 3) points map, got shape {points.shape}")
-    if mask.shape != points.shape[:2]:
-        raise ValueError(f"mask: expected shape {points.shape[:2]} (the points map grid), "
+    if mask.shape != shape:
+        raise ValueError(f"mask: expected shape {shape} (the points map grid), "
                          f"got {mask.shape}")
     if mask.dtype != bool:
         raise ValueError(f"mask: expected a bool array, got dtype {mask.dtype}")
@@ -331,7 +329,7 @@ def seed_and_grow(cap: Features, ref: Features, points, mask, *, metres_per_pixe
 
     cap:    Features of the captured image (capture-grid pixel coords).
     ref:    Features of the reference scan (reference pixel coords, oblique views merged).
-    points: (H, W, 3) world metres on the capture grid, NaN where unknown.
+    points: (H, W, 3) world metres on the capture grid, NaN where unknown (or its SurfaceMap).
     mask:   (H, W) bool cloth mask.
     metres_per_pixel: alpha_r of Eq. 5.2, metres per reference pixel.
     k_s:    maximum allowed stretch/compression (thesis: 10%).

@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
-from capture.geodesic import DEFAULT_JUMP_FACTOR, geodesic_distance, prepare_surface
+from capture.geodesic import DEFAULT_JUMP_FACTOR, geodesic_distance, grid_shape, prepare_surface
 from capture.seed_and_grow import Matches
 
 
@@ -275,7 +275,7 @@ def verify(matches: Matches, points, *, metres_per_pixel: float, k_s: float = 0.
     """Three-stage Delaunay-voting verification of matches (thesis §5.3).
 
     matches: Matches from ``seed_and_grow`` (cap_xy, uv, seed_group are used).
-    points:  (H, W, 3) world metres on the capture grid, NaN where unknown.
+    points:  (H, W, 3) world metres on the capture grid, NaN where unknown (or its SurfaceMap).
     metres_per_pixel: metres per reference pixel (sets the default ``position_tol``).
     k_s:     maximum stretch/compression of Eq. 5.3.
     threshold: minimum mean vote (fraction of passing edges) an item must reach.
@@ -287,9 +287,7 @@ def verify(matches: Matches, points, *, metres_per_pixel: float, k_s: float = 0.
     if not isinstance(matches, Matches):
         raise ValueError(f"matches: expected capture.seed_and_grow.Matches, "
                          f"got {type(matches).__name__}")
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 3 or points.shape[2] != 3:
-        raise ValueError(f"points: expected a (H, W, 3) points map, got shape {points.shape}")
+    grid_shape(points)
     if metres_per_pixel <= 0:
         raise ValueError(f"metres_per_pixel: expected > 0, got {metres_per_pixel}")
     if not 0 <= threshold <= 1:
