@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.evaluate import PRECISION_TOL, read_ground_truth, sample_truth
+from capture.evaluate import (PRECISION_TOL, dense_uv_errors, feature_uv_errors, parameterised_fraction,
+                              read_ground_truth)
 from capture.features import Features, detect_capture_features, detect_reference_features
 from capture.parameterise import parameterise
 from capture.seed_and_grow import seed_and_grow
@@ -144,19 +145,16 @@ def run_frame(f: dict, ref: Features, mpp: float, sg_kwargs=None, ver_kwargs=Non
         uv, times["parameterisation"] = np.full(f["mask"].shape + (2,), np.nan), 0.0
         _CPU["parameterisation"] = 0.0
     cpu = dict(_CPU)
-    truth = sample_truth(f["uv_gt"], m.cap_xy)
-    err = np.linalg.norm(m.uv - truth, axis=1)
+    err = feature_uv_errors(f["uv_gt"], m.cap_xy, m.uv)
     known = np.isfinite(err)
-    visible = f["tri_id"] >= 0
-    both = np.isfinite(uv).all(-1) & np.isfinite(f["uv_gt"]).all(-1)
-    e = np.linalg.norm(uv[both] - f["uv_gt"][both], axis=1)
+    e = dense_uv_errors(uv, f["uv_gt"])
     return {
         "times": times, "cpu": cpu, "cap": cap, "matches": m, "keep": keep, "err": err,
         "detected": len(cap), "matched": len(m), "verified": int(keep.sum()),
         "precision": float(np.mean(err[keep & known] < PRECISION_TOL)),
         "wrong_verified": int(np.sum(keep & known & (err >= PRECISION_TOL))),
         "uv_rms_mm": float(np.sqrt(np.mean(e ** 2)) * 1e3),
-        "parameterised": float(np.mean(np.isfinite(uv[visible]).all(-1))),
+        "parameterised": parameterised_fraction(uv, f["tri_id"] >= 0),
     }
 
 

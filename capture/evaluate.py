@@ -55,6 +55,23 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan")
 
 
+def feature_uv_errors(uv_gt: np.ndarray, xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N,) metres: |uv - truth| of features at capture pixels xy (N, 2); NaN off the cloth."""
+    truth = sample_truth(uv_gt, xy) if len(xy) else np.zeros((0, 2))
+    return np.linalg.norm(uv - truth, axis=1)
+
+
+def dense_uv_errors(uv: np.ndarray, uv_gt: np.ndarray) -> np.ndarray:
+    """Metres: |uv - truth| over the pixels where both (H, W, 2) maps are known."""
+    both = np.all(np.isfinite(uv), -1) & np.all(np.isfinite(uv_gt), -1)
+    return np.linalg.norm(uv[both] - uv_gt[both], axis=1)
+
+
+def parameterised_fraction(uv: np.ndarray, visible: np.ndarray) -> float:
+    """Share of the truly visible cloth pixels that have a (u, v)."""
+    return float(np.mean(np.all(np.isfinite(uv[visible]), -1))) if visible.any() else float("nan")
+
+
 def evaluate_frame(run: dict, k: int, gt: dict, g: int) -> dict:
     """Scores of stored run frame k against truth frame g (see module doc)."""
     tri = gt["tri_id"][g]
@@ -69,21 +86,18 @@ def evaluate_frame(run: dict, k: int, gt: dict, g: int) -> dict:
 
     sel = run["feat_frame"] == k
     fxy, fuv = run["feat_pixel"][sel], run["feat_uv"][sel]
-    truth = sample_truth(uv_gt, fxy) if len(fxy) else np.zeros((0, 2))
-    err = np.linalg.norm(fuv - truth, axis=1)
+    err = feature_uv_errors(uv_gt, fxy, fuv)
     known = np.isfinite(err)
     out["verified_on_cloth"] = int(known.sum())
     out["precision"] = float(np.mean(err[known] < PRECISION_TOL)) if known.any() else float("nan")
     out["feature_uv_median_mm"] = float(np.median(err[known]) * 1e3) if known.any() else float("nan")
 
-    both = np.all(np.isfinite(uv), -1) & np.all(np.isfinite(uv_gt), -1)
-    out["dense_uv_rms_mm"] = _rms(np.linalg.norm(uv[both] - uv_gt[both], axis=1)) * 1e3
-    out["dense_uv_p95_mm"] = float(np.percentile(np.linalg.norm(uv[both] - uv_gt[both], axis=1), 95) * 1e3) \
-        if both.any() else float("nan")
+    e_uv = dense_uv_errors(uv, uv_gt)
+    out["dense_uv_rms_mm"] = _rms(e_uv) * 1e3
+    out["dense_uv_p95_mm"] = float(np.percentile(e_uv, 95) * 1e3) if e_uv.size else float("nan")
     both3 = np.all(np.isfinite(pts), -1) & np.all(np.isfinite(pts_gt), -1)
     out["points_rms_mm"] = _rms(np.linalg.norm(pts[both3] - pts_gt[both3], axis=1)) * 1e3
-    out["parameterised_fraction"] = (float(np.mean(np.all(np.isfinite(uv[visible]), -1)))
-                                     if visible.any() else float("nan"))
+    out["parameterised_fraction"] = parameterised_fraction(uv, visible)
     out["mask_precision"] = float(np.mean(visible[mask])) if mask.any() else float("nan")
 
     for name, key, region in (("raw", "disparity_raw", None), ("repaired", "disparity", mask)):
