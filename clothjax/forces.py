@@ -107,12 +107,15 @@ class ElementTerms(NamedTuple):
     """Forces and the factors of the Jacobian blocks at one state.
 
     f: ``(n_vert, 3)`` total force (elastic + damping + drag + gravity), N.
+    f_damp: ``(n_vert, 3)`` its damping and drag part, N. Both are linear in v with exactly the
+        solve's velocity Jacobian D, so ``f_damp = D v`` (:func:`clothjax.step.step` uses it).
     tri, bend: :class:`TriangleFactors`, :class:`BendFactors` (in the model's layouts).
     e_stretch, e_shear, e_bend: element energies (J), in the model's layouts.
     finite: ``(len(FORCE_TERMS),)`` bool, whether each force term is finite everywhere.
     """
 
     f: Float[Array, "n_vert 3"]
+    f_damp: Float[Array, "n_vert 3"]
     tri: TriangleFactors
     bend: BendFactors
     e_stretch: Array
@@ -376,11 +379,15 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
     f_st, f_sh, f_dt, f_dr = (lay.mask(TL, c) for c in (f_st, f_sh, f_dt, f_dr))
     f_b, f_db = lay.mask(BL, f_b), lay.mask(BL, f_db)
     f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
-    f = lay.scatter(TL, f_st + f_sh + f_dt + f_dr, n) + lay.scatter(BL, f_b + f_db, n) + f_g
+    # Elastic and damping parts scattered together, as 6 components per vertex.
+    cat = lambda a, b: jnp.concatenate([a, b], axis=1)
+    f_both = lay.scatter(TL, cat(f_st + f_sh, f_dt + f_dr), n) + lay.scatter(BL, cat(f_b, f_db), n)
+    f_damp = f_both[:, 3:]
+    f = f_both[:, :3] + f_damp + f_g
     allf = lambda a: jnp.all(jnp.isfinite(a))
     finite = jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr),
                         allf(f_g)])
-    return ElementTerms(f=f, tri=tf, bend=bf,
+    return ElementTerms(f=f, f_damp=f_damp, tri=tf, bend=bf,
                         e_stretch=lay.mask(TL, 0.5 * params.k_stretch * (C_u**2 + C_v**2)),
                         e_shear=lay.mask(TL, 0.5 * params.k_shear * C_s**2),
                         e_bend=lay.mask(BL, 0.5 * params.k_bend * bf.theta**2), finite=finite)

@@ -49,6 +49,12 @@ def _backward_euler(x, v, h):
     return Linearised(one, one, jnp.zeros_like(v), h * one, h * v, x, h * one)
 
 
+def u_per_v(integrator: str, h):
+    """The scalar c with ``u = c·v`` where a scheme's u is proportional to v (backward Euler:
+    h; midpoint: h/2), else ``None`` (BDF2's u also depends on the history)."""
+    return {"backward_euler": h, "midpoint": 0.5 * h}.get(integrator)
+
+
 def coefficients(integrator: str, state, h) -> Linearised:
     """The coefficients of the linear system for ``integrator`` at ``state``."""
     x, v = state.x, state.v

@@ -114,12 +114,14 @@ def mask(layout: ElementLayout, values):
 
 
 def scatter(layout: ElementLayout, F, n: int):
-    """Sum per-element vertex vectors ``F (m, 3, *batch)`` (already masked) onto vertices."""
+    """Sum per-element vertex vectors ``F (m, c, *batch)`` (already masked, c components,
+    usually 3) onto vertices: ``(n, c)``."""
+    c = F.shape[1]
     if not layout.is_stencil:
-        vals = jnp.moveaxis(F, (0, 1), (1, 2)).reshape(-1, 3)
-        return jnp.zeros((n, 3), F.dtype).at[layout.elems.reshape(-1)].add(vals)
+        vals = jnp.moveaxis(F, (0, 1), (1, 2)).reshape(-1, c)
+        return jnp.zeros((n, c), F.dtype).at[layout.elems.reshape(-1)].add(vals)
     lo, hi = _pads(layout.deltas)
-    out = jnp.zeros((3, n + lo + hi), F.dtype)
+    out = jnp.zeros((c, n + lo + hi), F.dtype)
     for i in range(layout.m):
         for g, d in enumerate(layout.deltas):
             out = out.at[:, lo + d[i]: lo + d[i] + n].add(F[i, :, g])

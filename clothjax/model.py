@@ -153,6 +153,7 @@ class State(eqx.Module):
     contact_impulse: ``(n_vert,)`` normal contact impulse of the last step, N·s
         (negative = adhesive, which releases the contact).
     dv: ``(n_vert, 3)`` the last step's velocity change, m/s (MPCG's starting guess).
+    dv_prev: ``(n_vert, 3)`` the velocity change of the step before, m/s (extrapolates the guess).
     """
 
     x: Float[Array, "n_vert 3"]
@@ -163,6 +164,7 @@ class State(eqx.Module):
     has_prev: Bool[Array, ""]
     contact_impulse: Float[Array, " n_vert"]
     dv: Float[Array, "n_vert 3"]
+    dv_prev: Float[Array, "n_vert 3"]
 
 
 def initial_state(model_or_mesh, x=None, v=None, t: float = 0.0) -> State:
@@ -176,7 +178,7 @@ def initial_state(model_or_mesh, x=None, v=None, t: float = 0.0) -> State:
             raise ValueError(f"initial_state: {name} must have shape ({n}, 3), got {a.shape}")
     return State(x=x, v=v, t=jnp.asarray(t, dtype=x.dtype), x_prev=x, v_prev=v,
                  has_prev=jnp.asarray(False), contact_impulse=jnp.zeros((n,), x.dtype),
-                 dv=jnp.zeros((n, 3), x.dtype))
+                 dv=jnp.zeros((n, 3), x.dtype), dv_prev=jnp.zeros((n, 3), x.dtype))
 
 
 class Control(eqx.Module):

@@ -6,17 +6,19 @@ import dataclasses
 from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from .colliders import nearest_contact
 from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, stiffness_product, triangle_blocks,
                      vertex_masses)
-from .integrators import INTEGRATORS, coefficients
+from .integrators import INTEGRATORS, coefficients, u_per_v
 from .model import ClothModel, Control, State
 from .mpcg import filtered_solve
 from . import layout as lay
-from .sparse import assemble
+from .sparse import assemble, matvec_cols
 from .stretch_shear import stretch_magnitudes
 
 
@@ -28,6 +30,11 @@ class SolverConfig:
     cg_tol: MPCG relative tolerance ε (thesis Table 3.1: 0.01).
     cg_max_iter: MPCG iteration cap.
     method: ``"mpcg"`` or ``"dense"`` (direct solve, tiny meshes only).
+    guess_extrapolation: w in MPCG's starting guess Δv_{k−1} + w (Δv_{k−1} − Δv_{k−2}). w = 0 is
+        B&W's warm start (the previous step's Δv); the default 0.5 cut hanging66's CG
+        iterations from 44.1 to 35.4 per step (100 steps, projected). w = 1 (linear
+        extrapolation) is worse there (54.7): it doubles the previous solves' tolerance-level
+        errors. The guess changes where CG starts, not what it converges to (within ``cg_tol``).
     jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
         semi-definite part only, so the implicit system is SPD for any state and step:
         robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
@@ -39,6 +46,7 @@ class SolverConfig:
     cg_max_iter: int = 1500
     method: str = "mpcg"
     jacobian: str = "exact"
+    guess_extrapolation: float = 0.5
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -49,6 +57,9 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.cg_max_iter must be a positive integer, got {self.cg_max_iter!r}")
         if self.method not in ("mpcg", "dense"):
             raise ValueError(f"SolverConfig.method must be 'mpcg' or 'dense', got {self.method!r}")
+        if not (0.0 <= self.guess_extrapolation <= 1.0):
+            raise ValueError("SolverConfig.guess_extrapolation must be in [0, 1], "
+                             f"got {self.guess_extrapolation!r}")
         if self.jacobian not in JACOBIANS:
             raise ValueError(f"SolverConfig.jacobian must be one of {JACOBIANS}, got {self.jacobian!r}")
 
@@ -119,6 +130,21 @@ def _system_product(jacobian, args, u):
                                             d_weight=d_weight, jacobian=jacobian)
 
 
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _apply_system(offsets, product_fn, cols, blocks, product_args, u):
+    """A u ``(n, 3)`` from the assembled blocks (one block product); its derivatives come from
+    the matrix-free ``product_fn`` (the blocks' own tangent is never formed or transposed)."""
+    return matvec_cols(cols, offsets, blocks, u.T).T
+
+
+@_apply_system.defjvp
+def _apply_system_jvp(offsets, product_fn, primals, tangents):
+    cols, blocks, args, u = primals
+    _, _, d_args, du = tangents
+    y = _apply_system(offsets, product_fn, cols, blocks, args, u)
+    return y, jax.jvp(product_fn, (args, u), (d_args, du))[1]
+
+
 def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
     """Advance ``state`` by ``dt`` seconds; returns ``(new_state, StepStats)``."""
     mesh, st = model.mesh, model.structure
@@ -138,12 +164,20 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
     # from it instead of differentiating the block assembly.
     product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
-    A_mv = lambda y: product[0](product[1], y)
-    Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
+    A_mv = lambda y: _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], y)
+    c_u = u_per_v(cfg.integrator, h)
+    if c_u is None:
+        Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
+    else:
+        # u = c_u v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
+        # linear in v with exactly the solve's D): K u = c_u (M v − a f_damp − A v)/b, one
+        # block product instead of the O(m)-per-element product (~10 % of a forward step).
+        Ku = c_u * (m[:, None] * v - a * terms.f_damp - A_mv(v)) / b
     rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
-    dv, info = filtered_solve(st, blocks, rhs, S, z, state.dv, tol=cfg.cg_tol,
+    guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
+    dv, info = filtered_solve(st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
                               max_iter=cfg.cg_max_iter, method=cfg.method, product=product)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
@@ -173,5 +207,6 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
         finite_terms=jnp.concatenate([terms.finite, solve_ok[None]]),
     )
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
-                      has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv)
+                      has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv,
+                      dv_prev=state.dv)
     return new_state, stats

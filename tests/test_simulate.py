@@ -98,3 +98,16 @@ def test_adaptive_run_respects_stretch_limit():
     X = np.moveaxis(res.x[:, np.asarray(MESH.faces)], (2, 3), (0, 1))
     sm = np.stack([np.asarray(stretch_magnitudes(X[..., k, :], MESH.tri_duv_inv)) for k in range(len(res.times))])
     assert np.max(np.abs(np.diff(sm, axis=0))) <= 5e-4 + 1e-12
+
+
+def test_guess_extrapolation_moves_the_start_not_the_solution():
+    with pytest.raises(ValueError, match="guess_extrapolation"):
+        cj.SolverConfig(guess_extrapolation=1.5)
+    runs = {w: _run(solver=cj.SolverConfig(cg_tol=1e-11, guess_extrapolation=w)) for w in (0.0, 0.5)}
+    np.testing.assert_allclose(np.asarray(runs[0.5].x), np.asarray(runs[0.0].x), atol=1e-9)
+    # dv_prev carries the step before's Δv, which the extrapolation needs.
+    model = cj.make_model(MESH, pins=TOP)
+    run = lambda k: cj.simulate(model, cj.ClothParams(), cj.initial_state(model), dt=5e-3, n_frames=k)
+    a, b = run(6).final_state, run(7).final_state
+    np.testing.assert_array_equal(np.asarray(b.dv_prev), np.asarray(a.dv))
+    assert np.abs(np.asarray(b.dv) - np.asarray(a.dv)).max() > 0

@@ -92,3 +92,29 @@ def test_zero_rhs_gives_zero_without_nan():
     S = jnp.tile(jnp.eye(3), (n, 1, 1))
     dv, info = filtered_solve(model.structure, blocks, jnp.zeros((n, 3)), S, jnp.zeros((n, 3)))
     assert np.all(np.asarray(dv) == 0.0) and bool(info.converged)
+
+
+@pytest.mark.parametrize("permute", [False, True])
+@pytest.mark.parametrize("jacobian", ["exact", "projected"])
+def test_damping_forces_are_the_velocity_jacobian_times_v(permute, jacobian):
+    """f_damp = D v exactly (damping and drag are linear in v), so the step's right-hand side
+    K u = c (M v − a f_damp − A v)/b from the assembled A equals the element product."""
+    mesh, x = perturbed_grid(3, 3, permute=permute)
+    model = cj.make_model(mesh)
+    p = cj.ClothParams(k_drag=0.7)
+    v = jnp.asarray(np.random.default_rng(1).standard_normal(x.shape))
+    terms = forces.element_terms(model, p, jnp.asarray(x), v, bend_hessian=jacobian == "exact")
+    m = cj.vertex_masses(mesh, p)
+    a, b = 5e-3, 2.5e-5
+    blocks = sparse.assemble(model.structure, jnp.eye(3)[:, :, None] * m,
+                             forces.triangle_blocks(terms.tri, p, b, a, jacobian=jacobian),
+                             forces.bend_blocks(terms.bend, p, b, a, jacobian=jacobian),
+                             model.tri_layout, model.bend_layout)
+    Av = sparse.matvec(model.structure, blocks, v.T).T
+    Ku = (m[:, None] * v - a * terms.f_damp - Av) / b
+    ref = -forces.stiffness_product(model, terms, p, v, jacobian=jacobian)
+    np.testing.assert_allclose(np.asarray(Ku), np.asarray(ref), rtol=0, atol=1e-9 * np.abs(ref).max())
+    # And D v alone, from the element product with the damping weight only.
+    Dv = -forces.element_product((model.tri_layout, model.bend_layout), terms.tri, terms.bend, p, v,
+                                 k_weight=0.0, d_weight=1.0, jacobian=jacobian)
+    np.testing.assert_allclose(np.asarray(terms.f_damp), np.asarray(Dv), atol=1e-12 * np.abs(Dv).max())
