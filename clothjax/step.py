@@ -32,9 +32,9 @@ class SolverConfig:
     method: ``"mpcg"`` or ``"dense"`` (direct solve, tiny meshes only).
     guess_extrapolation: w in MPCG's starting guess Δv_{k−1} + w (Δv_{k−1} − Δv_{k−2}). w = 0 is
         B&W's warm start (the previous step's Δv); the default 0.5 cut hanging66's CG
-        iterations from 44.1 to 35.4 per step (100 steps, projected). w = 1 (linear
-        extrapolation) is worse there (54.7): it doubles the previous solves' tolerance-level
-        errors. The guess changes where CG starts, not what it converges to (within ``cg_tol``).
+        iterations from 47.1 to 38.3 per step (200 steps, projected; benchmarks/RESULTS.md).
+        w = 1 (linear extrapolation) is worse (54.7 vs 44.1 over 100 steps): it doubles the
+        previous solves' tolerance-level errors. The guess changes where CG starts, not what it converges to (within ``cg_tol``).
     jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
         semi-definite part only, so the implicit system is SPD for any state and step:
         robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
