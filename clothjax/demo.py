@@ -51,8 +51,10 @@ def main(argv=None):
     log.info("tablecloth: %dx%d patches, %d frames x %d steps of %g s (compiling first)...",
              args.patches, args.patches, args.frames, substeps, args.dt)
     t0 = time.perf_counter()
+    # The projected Jacobian keeps the implicit system SPD while the cloth folds over the table
+    # edge (compression); with the exact one MPCG can break down there (benchmarks/RESULTS.md).
     out = cj.simulate(model, params, cj.initial_state(model, x=x0), dt=args.dt, n_frames=args.frames,
-                      substeps=substeps)
+                      substeps=substeps, solver=cj.SolverConfig(jacobian="projected"))
     wall = time.perf_counter() - t0
     args.out.mkdir(parents=True, exist_ok=True)
     out.save(args.out / "rollout.npz")

@@ -230,3 +230,13 @@ def test_export_frames(tmp_path):
     bad[2, 0, 0] = np.nan
     with pytest.raises(ValueError, match=r"frames_x\[2\]: x: 1 vertex positions are not finite"):
         export_frames(tmp_path / "bad", bad, f)
+
+
+def test_demo_writes_its_outputs(tmp_path):
+    """The README's main job (``make demo``), on a small cloth and a short drop."""
+    from clothjax import demo
+
+    demo.main(["--out", str(tmp_path), "--patches", "10", "--seconds", "0.2", "--frames", "2"])
+    for name in ("drape.png", "rollout.npz"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert list(tmp_path.glob("*.obj")) or list(tmp_path.rglob("*.obj"))
