@@ -44,15 +44,15 @@ class Linearised(NamedTuple):
     c: jnp.ndarray
 
 
+# Schemes whose u is c·v with c = Linearised.c (backward Euler: h, midpoint: h/2); BDF2's u
+# also depends on the history.
+U_IS_C_TIMES_V = ("backward_euler", "midpoint")
+
+
 def _backward_euler(x, v, h):
     one = jnp.ones((), x.dtype)
-    return Linearised(one, one, jnp.zeros_like(v), h * one, h * v, x, h * one)
-
-
-def u_per_v(integrator: str, h):
-    """The scalar c with ``u = c·v`` where a scheme's u is proportional to v (backward Euler:
-    h; midpoint: h/2), else ``None`` (BDF2's u also depends on the history)."""
-    return {"backward_euler": h, "midpoint": 0.5 * h}.get(integrator)
+    c = h * one
+    return Linearised(one, one, jnp.zeros_like(v), h * one, c * v, x, c)
 
 
 def coefficients(integrator: str, state, h) -> Linearised:
@@ -62,8 +62,9 @@ def coefficients(integrator: str, state, h) -> Linearised:
         return _backward_euler(x, v, h)
     if integrator == "midpoint":
         half = 0.5 * jnp.ones((), x.dtype)
+        c = half * h
         return Linearised(half, 0.25 * jnp.ones((), x.dtype), jnp.zeros_like(v), h * jnp.ones((), x.dtype),
-                          0.5 * h * v, x + 0.5 * h * v, 0.5 * h * jnp.ones((), x.dtype))
+                          c * v, x + c * v, c)
     if integrator == "bdf2":
         xp, vp = state.x_prev, state.v_prev
         bdf = Linearised(jnp.asarray(2.0 / 3.0, x.dtype), jnp.asarray(4.0 / 9.0, x.dtype),

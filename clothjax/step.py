@@ -14,7 +14,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .colliders import nearest_contact
 from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, stiffness_product, triangle_blocks,
                      vertex_masses)
-from .integrators import INTEGRATORS, coefficients, u_per_v
+from .integrators import INTEGRATORS, U_IS_C_TIMES_V, coefficients
 from .model import ClothModel, Control, State
 from .mpcg import filtered_solve
 from . import layout as lay
@@ -34,7 +34,8 @@ class SolverConfig:
         B&W's warm start (the previous step's Δv); the default 0.5 cut hanging66's CG
         iterations from 47.1 to 38.3 per step (200 steps, projected; benchmarks/RESULTS.md).
         w = 1 (linear extrapolation) is worse (54.7 vs 44.1 over 100 steps): it doubles the
-        previous solves' tolerance-level errors. The guess changes where CG starts, not what it converges to (within ``cg_tol``).
+        previous solves' tolerance-level errors. The guess changes where CG starts, not what it
+        converges to (within ``cg_tol``).
     jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
         semi-definite part only, so the implicit system is SPD for any state and step:
         robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
@@ -165,14 +166,13 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     # from it instead of differentiating the block assembly.
     product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
     A_mv = lambda y: _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], y)
-    c_u = u_per_v(cfg.integrator, h)
-    if c_u is None:
-        Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
-    else:
-        # u = c_u v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
-        # linear in v with exactly the solve's D): K u = c_u (M v − a f_damp − A v)/b, one
+    if cfg.integrator in U_IS_C_TIMES_V:
+        # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
+        # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one
         # block product instead of the O(m)-per-element product (~10 % of a forward step).
-        Ku = c_u * (m[:, None] * v - a * terms.f_damp - A_mv(v)) / b
+        Ku = lin.c * (m[:, None] * v - a * terms.f_damp - A_mv(v)) / b
+    else:
+        Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
     rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)

@@ -239,4 +239,4 @@ def test_demo_writes_its_outputs(tmp_path):
     demo.main(["--out", str(tmp_path), "--patches", "10", "--seconds", "0.2", "--frames", "2"])
     for name in ("drape.png", "rollout.npz"):
         assert (tmp_path / name).stat().st_size > 0
-    assert list(tmp_path.glob("*.obj")) or list(tmp_path.rglob("*.obj"))
+    assert list((tmp_path / "frames").glob("*.obj"))
