@@ -31,7 +31,7 @@ from capture.evaluate import (PRECISION_TOL, dense_uv_errors, feature_uv_errors,
                               read_ground_truth)
 from capture.features import Features, detect_capture_features, detect_reference_features
 from capture.parameterise import parameterise
-from capture.seed_and_grow import seed_and_grow
+from capture.seed_and_grow import reference_index, seed_and_grow
 from capture.verification import verify
 
 SEQUENCES = {   # as benchmarks.capture_pipeline --frames 6 --fall-frames 3
@@ -127,13 +127,16 @@ def _t(fn, name):
     return r, time.perf_counter() - t
 
 
-def run_frame(f: dict, ref: Features, mpp: float, sg_kwargs=None, ver_kwargs=None) -> dict:
+def run_frame(f: dict, ref: Features, mpp: float, sg_kwargs=None, ver_kwargs=None, index=None) -> dict:
+    """Matching stages on one cached frame; ``index``: ``reference_index(ref)``, built once per
+    sequence as capture.run does (None: seed_and_grow builds it, ~0.5 s, inside its timing)."""
     sg_kwargs, ver_kwargs = sg_kwargs or {}, ver_kwargs or {}
     times = {}
     cap, times["capture SIFT"] = _t(lambda: detect_capture_features(f["image"], f["mask"]),
                                     "capture SIFT")
     m, times["seed-and-grow"] = _t(lambda: seed_and_grow(cap, ref, f["points"], f["mask"],
-                                                         metres_per_pixel=mpp, **sg_kwargs),
+                                                         metres_per_pixel=mpp, index=index,
+                                                         **sg_kwargs),
                                    "seed-and-grow")
     keep, times["verification"] = _t(lambda: verify(m, f["points"], metres_per_pixel=mpp,
                                                     **ver_kwargs), "verification")
@@ -163,13 +166,14 @@ def run(out: Path, names, repeats: int, frames=None, sg_kwargs=None, ver_kwargs=
     summary = {}
     for name in names:
         ref, mpp = load_reference(out, name)
+        index = reference_index(ref, checks=(sg_kwargs or {}).get("flann_checks", 64))
         paths = sorted(out.glob(f"{name}_[0-9][0-9][0-9].npz"))
         if frames is not None:
             paths = [p for p in paths if int(p.stem.split("_")[1]) in frames]
         rows = []
         for p in paths:
             f = load_frame(p, points)
-            reps = [run_frame(f, ref, mpp, sg_kwargs, ver_kwargs) for _ in range(repeats)]
+            reps = [run_frame(f, ref, mpp, sg_kwargs, ver_kwargs, index) for _ in range(repeats)]
             r = reps[-1]
             r["times"] = {k: statistics.median(x["times"][k] for x in reps) for k in r["times"]}
             r["cpu"] = {k: statistics.median(x["cpu"][k] for x in reps) for k in r["cpu"]}

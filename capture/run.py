@@ -35,7 +35,7 @@ from capture.folder import CaptureFolder, load_capture, read_background, read_fr
 from capture.geodesic import prepare_surface
 from capture.hole_fill import fill_holes
 from capture.parameterise import parameterise
-from capture.seed_and_grow import seed_and_grow
+from capture.seed_and_grow import reference_index, seed_and_grow
 from capture.stereo import cloth_mask, compute_disparity, disparity_to_points, rectify, rectify_images
 from capture.subpixel import reject_outliers, subpixel_refine
 from capture.tables import write_tables
@@ -123,6 +123,7 @@ class CaptureRun:
         self.rect_background = (None if bg is None else
                                 cv2.remap(bg, self.rect.map_ref[0], self.rect.map_ref[1], cv2.INTER_LINEAR))
         self.reference_features = detect_reference_features(capture.reference)
+        self.reference_index = reference_index(self.reference_features)
 
     def process(self, k: int, tm: _Timer) -> tuple[dict, dict]:
         """Run every stage on the k-th frame; returns (per-frame record, diagnostics inputs)."""
@@ -145,7 +146,8 @@ class CaptureRun:
         disp = tm("subpixel", subpixel_refine, filled, mask) if thesis else filled
         points, surface = tm("points", _points_and_surface, disp, self.rect)
         feats = tm("features", detect_capture_features, rect_ref, mask)
-        matches = tm("matching", seed_and_grow, feats, self.reference_features, surface, mask, metres_per_pixel=mpp)
+        matches = tm("matching", seed_and_grow, feats, self.reference_features, surface, mask, metres_per_pixel=mpp,
+                     index=self.reference_index)
         keep = tm("verification", verify, matches, surface, metres_per_pixel=mpp) if len(matches) else np.zeros(0, bool)
         good = matches.subset(keep)
         if len(good) < MIN_VERIFIED:

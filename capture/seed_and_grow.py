@@ -136,7 +136,7 @@ class _Matcher:
     """
 
     def __init__(self, cap, ref, points, mask, metres_per_pixel, k_s, r_c, ratio, max_distance,
-                 position_tol, occluded_outer_factor, min_group_size, flann_checks):
+                 position_tol, occluded_outer_factor, min_group_size, index):
         self.cap, self.ref = cap, ref
         self.surf = prepare_surface(points)
         self.mpp, self.k_s, self.r_c = metres_per_pixel, k_s, r_c
@@ -174,7 +174,7 @@ class _Matcher:
         self.nb_ptr = np.searchsorted(src[o], np.arange(len(cap) + 1))
         # The compression-bounded outer radius of a pair at the full r_c (see ``expand``).
         self.wide_outer = (r_c * self.surf.footprint / (1.0 - k_s) + 2 * tol) / metres_per_pixel
-        self.flann = _flann_index(ref.desc, flann_checks)
+        self.flann = index.flann
         self.order: list[int] = []
 
     # -- seeding (§5.2.1) -------------------------------------------------------------------
@@ -284,22 +284,29 @@ class _Matcher:
         return True
 
 
-_FLANN_CACHE: dict = {}
+@dataclass(frozen=True)
+class ReferenceIndex:
+    """FLANN randomised k-d trees (4) over a reference feature set's descriptors, for the seed
+    search. Building it takes ~0.5 s for 60k features: build it once per reference
+    (``reference_index``) and pass it to every frame's ``seed_and_grow``."""
+
+    n_features: int
+    checks: int
+    flann: object
 
 
-def _flann_index(desc: np.ndarray, checks: int):
-    """FLANN randomised k-d trees (4) over the reference descriptors, built once per reference
-    feature set and reused for every frame of a run (the build is ~0.5 s for 60k features)."""
-    key = (id(desc), desc.shape, int(checks))
-    hit = _FLANN_CACHE.get(key)
-    if hit is not None and hit[0] is desc:
-        return hit[1]
+def reference_index(ref: Features, *, checks: int = 64, seed: int = 0) -> ReferenceIndex:
+    """The FLANN index of ``ref``'s descriptors; ``checks``: leaves searched by the best-bin-first
+    k-d tree search. The trees are randomised from OpenCV's RNG, which is seeded with ``seed``
+    first (``cv2.setRNGSeed``), so the same reference always gives the same index and matches."""
+    _check_features(ref, "ref")
+    if int(checks) < 1:
+        raise ValueError(f"checks: expected >= 1, got {checks}")
+    cv2.setRNGSeed(int(seed))
     flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": int(checks)})
-    flann.add([np.ascontiguousarray(desc, dtype=np.float32)])
+    flann.add([np.ascontiguousarray(ref.desc, dtype=np.float32)])
     flann.train()
-    _FLANN_CACHE.clear()
-    _FLANN_CACHE[key] = (desc, flann)
-    return flann
+    return ReferenceIndex(n_features=len(ref), checks=int(checks), flann=flann)
 
 
 def scale_tiers(scale: np.ndarray, *, min_seed_scale: float, tier_ratio: float) -> list[np.ndarray]:
@@ -324,7 +331,7 @@ def seed_and_grow(cap: Features, ref: Features, points, mask, *, metres_per_pixe
                   max_distance: float = 300.0, position_tol: float | None = None,
                   occluded_outer_factor: float = 3.0, min_group_size: int = 3,
                   min_seed_scale: float = 3.0, tier_ratio: float = 1.5, flann_checks: int = 64,
-                  progress: bool = False) -> Matches:
+                  index: ReferenceIndex | None = None, progress: bool = False) -> Matches:
     """Match captured features to reference features by seed-and-grow (thesis §5.2).
 
     cap:    Features of the captured image (capture-grid pixel coords).
@@ -341,7 +348,8 @@ def seed_and_grow(cap: Features, ref: Features, points, mask, *, metres_per_pixe
     occluded_outer_factor: across an occlusion the ring's outer radius is this times g~/alpha_r.
     min_group_size: a seed group smaller than this counts as "failed to grow".
     min_seed_scale, tier_ratio: seed tiers (see ``scale_tiers``), SIFT size in capture pixels.
-    flann_checks: leaves searched by the best-bin-first k-d tree search.
+    flann_checks: leaves searched by the best-bin-first k-d tree search (when ``index`` is None).
+    index:  ``reference_index(ref)``, built once for a run's frames; None builds it here.
     progress: show a tqdm bar over the captured features classified.
     Returns Matches in acceptance order.
     """
@@ -356,8 +364,15 @@ def seed_and_grow(cap: Features, ref: Features, points, mask, *, metres_per_pixe
         raise ValueError(f"r_c: expected > 0 capture pixels, got {r_c}")
     if min_group_size < 1:
         raise ValueError(f"min_group_size: expected >= 1, got {min_group_size}")
+    if index is None:
+        index = reference_index(ref, checks=flann_checks)
+    elif not isinstance(index, ReferenceIndex) or index.n_features != len(ref):
+        got = (f"an index of {index.n_features} features" if isinstance(index, ReferenceIndex)
+               else type(index).__name__)
+        raise ValueError(f"index: expected reference_index(ref) of the {len(ref)} reference features, "
+                         f"got {got}")
     m = _Matcher(cap, ref, points, mask, metres_per_pixel, k_s, r_c, ratio, max_distance,
-                 position_tol, occluded_outer_factor, min_group_size, flann_checks)
+                 position_tol, occluded_outer_factor, min_group_size, index)
     gid = 0
     with tqdm(total=len(cap), desc="seed-and-grow", unit="feat", disable=not progress) as bar:
         bar.update(int((m.state == REJECTED).sum()))

@@ -6,7 +6,7 @@ import pytest
 
 from capture.features import Features, detect_capture_features, detect_reference_features
 from capture.geodesic import sample_points
-from capture.seed_and_grow import ring_radii, scale_tiers, seed_and_grow
+from capture.seed_and_grow import reference_index, ring_radii, scale_tiers, seed_and_grow
 from tests.capture.match_fixtures import make_frame
 
 
@@ -136,3 +136,14 @@ def test_growth_crosses_an_occluding_fold_with_stretch_constraint_only():
                             for g in np.unique(m.seed_group[good]))
     assert spans[3.0] > 0.9
     assert spans[1.0] < 0.5
+
+
+def test_prebuilt_reference_index_gives_the_same_matches(fold):
+    frame, ref, cap, m = fold
+    kw = dict(metres_per_pixel=frame.metres_per_pixel)
+    b = seed_and_grow(cap, ref, frame.points, frame.mask, index=reference_index(ref), **kw)
+    np.testing.assert_array_equal(b.cap_index, m.cap_index)
+    np.testing.assert_array_equal(b.ref_index, m.ref_index)
+    half = Features(*(getattr(ref, k)[: len(ref) // 2] for k in ("xy", "scale", "angle", "desc", "view")))
+    with pytest.raises(ValueError, match="index: expected reference_index"):
+        seed_and_grow(cap, ref, frame.points, frame.mask, index=reference_index(half), **kw)
