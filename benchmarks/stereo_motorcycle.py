@@ -12,7 +12,7 @@ whole pixels as the thesis' system was, it reports:
 * filled: after ``capture.hole_fill.fill_holes`` over the whole image (thesis §4.1);
 * filled + subpixel: then ``capture.subpixel.subpixel_refine`` with delta = 1 px (thesis §4.2);
 * rejected + filled + subpixel: ``capture.subpixel.reject_outliers`` first (not in the thesis; the
-  capture pipeline's default);
+  capture pipeline's ``--reject-outliers``);
 * for reference SGBM with OpenCV's own 1/16-px estimate, raw and filled.
 
 Metrics over pixels with known ground truth: bad-2.0 and bad-0.5 (fraction with |d - gt| above

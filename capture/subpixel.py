@@ -62,7 +62,7 @@ the full box (frame 0 above, truth ~100.86 px everywhere, 2.2 % of the raw value
 step: RMS 0.196 px raw, 0.199 filled, 0.324 after the step). ``reject_outliers`` (not in the
 thesis) sets pixels whose integer disparity differs from the median of a 15x15 window by a whole
 step or more to NaN, so that the §4.1 Laplace fill replaces them before §4.2; capture.run does this
-by default (``RunOptions.reject_outliers``). Measured (window 5 / 9 / 15 / 21 / 31 px): 1.1 / 1.6
+when asked (``RunOptions.reject_outliers``, ``--reject-outliers``; off by default). Measured (window 5 / 9 / 15 / 21 / 31 px): 1.1 / 1.6
 / 1.8 / 1.9 / 2.0 % rejected, RMS after §4.2 0.331 / 0.302 / 0.194 / 0.214 / 0.231 px on frame 0;
 on frame 5 of a 6-frame corner lift (lifted corner) 0.376 px without, 0.366 px with the 15 px
 window (0.310 -> 0.296 px on the raw-valid pixels). Giving the filled pixels a wider box did not

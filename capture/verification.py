@@ -15,7 +15,7 @@ edge joining one of its features to a different seed group.  The items with the 
 vote are rejected and the triangulation and votes are recomputed, until every remaining item's
 mean vote reaches ``threshold`` (for features, each round rejects every failing feature that is
 the poorest among its failing Delaunay neighbours, so distant bad features go in one batch).
-Three stages (§5.3):
+Three stages of §5.3 and a fourth of ours:
 
 1. feature errors within each seed group (triangulating that group alone);
 2. seed errors between seed groups (one group rejected per round; ties -> smaller group);
@@ -272,7 +272,8 @@ def verify(matches: Matches, points, *, metres_per_pixel: float, k_s: float = 0.
            threshold: float = 0.7, position_tol: float | None = None,
            jump_factor: float = DEFAULT_JUMP_FACTOR,
            max_affine_residual: float | None = 0.002) -> np.ndarray:
-    """Three-stage Delaunay-voting verification of matches (thesis §5.3).
+    """Delaunay-voting verification of matches: the three stages of thesis §5.3, then the local
+    affine stage 4 (ours; module docstring).
 
     matches: Matches from ``seed_and_grow`` (cap_xy, uv, seed_group are used).
     points:  (H, W, 3) world metres on the capture grid, NaN where unknown (or its SurfaceMap).
