@@ -65,6 +65,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from . import layout as lay
@@ -111,7 +112,8 @@ class ElementTerms(NamedTuple):
         solve's velocity Jacobian D, so ``f_damp = D v`` (:func:`clothjax.step.step` uses it).
     tri, bend: :class:`TriangleFactors`, :class:`BendFactors` (in the model's layouts).
     e_stretch, e_shear, e_bend: element energies (J), in the model's layouts.
-    finite: ``(len(FORCE_TERMS),)`` bool, whether each force term is finite everywhere.
+    finite: ``(len(FORCE_TERMS),)`` bool, whether each force term is finite everywhere
+        (evaluated term by term only when the total force is not finite).
     """
 
     f: Float[Array, "n_vert 3"]
@@ -214,7 +216,16 @@ def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian
         return _stack33([[uu * Mu[a][b] + vv * Mv[a][b] + c.g * g[i][a] * g[j][b] + drag[a][b]
                           + (uv if a == b else 0.0) for b in range(3)] for a in range(3)])
 
-    return [[block(i, j) for j in range(3)] for i in range(3)]
+    return _symmetric_blocks(block, 3)
+
+
+def _symmetric_blocks(block, m):
+    """Element matrix ``[i][j]`` from its blocks on and above the diagonal: the element
+    matrices are symmetric, so block (j, i) is block (i, j)ᵀ (a third fewer blocks for
+    triangles, 6 of 16 fewer for bend quads)."""
+    upper = {(i, j): block(i, j) for i in range(m) for j in range(i, m)}
+    return [[upper[i, j] if i <= j else jnp.swapaxes(upper[j, i], 0, 1) for j in range(m)]
+            for i in range(m)]
 
 
 def _unstack2(a):
@@ -287,7 +298,7 @@ def bend_blocks(bf: BendFactors, params, k_weight, d_weight, *, jacobian: str = 
         gg = _stack33([[cg[v][a] * g[w][b] for b in range(3)] for a in range(3)])
         return gg if H is None else gg + c_h * H[v][w]
 
-    return [[block(v, w) for w in range(4)] for v in range(4)]
+    return _symmetric_blocks(block, 4)
 
 
 def stiffness_product(model, terms: "ElementTerms", params, u, *, jacobian: str = "exact"):
@@ -357,6 +368,38 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
     """
     n = x.shape[0]
     TL, BL = model.tri_layout, model.bend_layout
+    tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db) = _force_terms(model, params, x, v, bend_hessian)
+    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+    # Elastic and damping parts scattered together, as 6 components per vertex.
+    cat = lambda a, b: jnp.concatenate([a, b], axis=1)
+    f_both = lay.scatter(TL, cat(f_st + f_sh, f_dt + f_dr), n) + lay.scatter(BL, cat(f_b, f_db), n)
+    f_damp = f_both[:, 3:]
+    f = f_both[:, :3] + f_damp + f_g
+    # A non-finite term makes the summed force non-finite (NaN and ±Inf propagate through
+    # the sums), so the per-term flags, which name the exploding term, are only evaluated
+    # when f is not finite: checking every element array each step cost ~10 % of a step.
+    finite = lax.cond(jnp.all(jnp.isfinite(f)),
+                      lambda: jnp.ones(len(FORCE_TERMS), bool),
+                      lambda: _term_flags(model, params, x, v))
+    C_u, C_v, C_s = tf.C
+    return ElementTerms(f=f, f_damp=f_damp, tri=tf, bend=bf,
+                        e_stretch=lay.mask(TL, 0.5 * params.k_stretch * (C_u**2 + C_v**2)),
+                        e_shear=lay.mask(TL, 0.5 * params.k_shear * C_s**2),
+                        e_bend=lay.mask(BL, 0.5 * params.k_bend * bf.theta**2), finite=finite)
+
+
+def _term_flags(model, params, x, v):
+    """Whether each of :data:`FORCE_TERMS` is finite everywhere, ``(6,)`` bool."""
+    _, _, (f_st, f_sh, f_dt, f_dr, f_b, f_db) = _force_terms(model, params, x, v, False)
+    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+    allf = lambda a: jnp.all(jnp.isfinite(a))
+    return jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr), allf(f_g)])
+
+
+def _force_terms(model, params, x, v, bend_hessian):
+    """Factors and masked element forces (stretch, shear, stretch/shear damping, drag, bend,
+    bend damping), in the model's element layouts."""
+    TL, BL = model.tri_layout, model.bend_layout
     tf = triangle_factors(lay.gather(TL, x), model.tri_duv_inv, model.tri_area, params,
                           model.area_scaling)
     V = lay.gather(TL, v)
@@ -378,19 +421,7 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
 
     f_st, f_sh, f_dt, f_dr = (lay.mask(TL, c) for c in (f_st, f_sh, f_dt, f_dr))
     f_b, f_db = lay.mask(BL, f_b), lay.mask(BL, f_db)
-    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
-    # Elastic and damping parts scattered together, as 6 components per vertex.
-    cat = lambda a, b: jnp.concatenate([a, b], axis=1)
-    f_both = lay.scatter(TL, cat(f_st + f_sh, f_dt + f_dr), n) + lay.scatter(BL, cat(f_b, f_db), n)
-    f_damp = f_both[:, 3:]
-    f = f_both[:, :3] + f_damp + f_g
-    allf = lambda a: jnp.all(jnp.isfinite(a))
-    finite = jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr),
-                        allf(f_g)])
-    return ElementTerms(f=f, f_damp=f_damp, tri=tf, bend=bf,
-                        e_stretch=lay.mask(TL, 0.5 * params.k_stretch * (C_u**2 + C_v**2)),
-                        e_shear=lay.mask(TL, 0.5 * params.k_shear * C_s**2),
-                        e_bend=lay.mask(BL, 0.5 * params.k_bend * bf.theta**2), finite=finite)
+    return tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db)
 
 
 def element_energies(mesh, params, x, area_scaling: str = "sqrt"):

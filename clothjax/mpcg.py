@@ -105,6 +105,16 @@ def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int):
     return y, CGInfo(iterations=it, residual=rel, converged=rel <= tol)
 
 
+def _filter_rhs(S9, y):
+    """S y for a right-hand side, as a batched dot: XLA:CPU then computes y once into a
+    buffer. As an element-wise product (``apply_blocks``) it fuses y into the filter and
+    re-evaluates each of y's components (block products, the caller's right-hand side and
+    its transposes) once per output component: on hanging66 that fusion took ~4 ms of a
+    ~30 ms step. (``lax.optimization_barrier`` does not stop it: XLA:CPU removes barriers
+    before fusion.)"""
+    return jnp.einsum("abn,bn->an", S9, y)
+
+
 def _dense_solve(op, rhs):
     shape = rhs.shape
     M = jax.jacfwd(lambda y: op(y.reshape(shape)).reshape(-1))(jnp.zeros(rhs.size, rhs.dtype))
@@ -135,7 +145,7 @@ def _operators(pattern, blocks, S9, P9):
 def _solve(offsets, options, product_fn, cols, diag_k, blocks, b, z, S9, P9, guess, product_args):
     tol, max_iter, method = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
-    rhs = filt(b - A(z))
+    rhs = _filter_rhs(S9, b - A(z))
     if method == "dense":
         y, info = _dense_solve(op, rhs)
     else:
@@ -158,7 +168,7 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
         # dA·Δv from the matrix-free product's own tangent: cheaper than the tangent of the
         # assembled blocks, and its transpose never touches the block assembly.
         dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (d_product_args,))[1]
-    t_rhs = filt(db - A(dz) - dA_dv)
+    t_rhs = _filter_rhs(S9, db - A(dz) - dA_dv)
 
     def solve(o, r):
         if method == "dense":

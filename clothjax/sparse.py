@@ -10,10 +10,17 @@ When every row's column offsets ``cols[k, i] − i`` are the same for all rows (
 regular grid), the pattern is *banded*: each slot is a contiguous shifted slice of x
 and the product needs no gather. Otherwise a padded ELL layout gathers per slot.
 
+Banded storage is *symmetric*: the implicit matrix A = M − αhD − βh²K is symmetric
+(every element matrix is), so only the slots of offsets o ≥ 0 are stored, the
+diagonal first, and A[i, i − o] = A[i − o, i]ᵀ is read from slot o at row i − o. That
+halves (13 → 7 slots on a grid with bending) the assembly, the filtered copy MPCG
+makes and the storage the solve streams through.
+
 Assembly adds element matrices into their slots: with stencil element layouts
-(:mod:`clothjax.layout`) on a banded pattern, block (i, j) of group g lands in the
-slot of offset δ_j − δ_i, shifted by δ_i rows — shifted slice additions only; in
-general, one scatter-add per step, with index maps computed once in numpy.
+(:mod:`clothjax.layout`) on a banded pattern, block (i, j) of group g with
+δ_j ≥ δ_i lands in the slot of offset δ_j − δ_i, shifted by δ_i rows — shifted slice
+additions only (its mirror block (j, i) = (i, j)ᵀ is not stored); in general, one
+scatter-add per step, with index maps computed once in numpy.
 """
 
 from __future__ import annotations
@@ -32,8 +39,10 @@ class BlockStructure(eqx.Module):
     cols: ``(K, n_vert)`` column vertex of each slot (padding repeats the row).
     diag_k: ``(n_vert,)`` slot of the diagonal block of each row.
     scatter_index: flat slot (row·K + k) of every element block, in the order
-        triangles (i, j) blocks, then bend quads (i, j), then the diagonal.
-    offsets: the K column offsets when the pattern is banded, else ``None`` (static).
+        triangles (i, j) blocks, then bend quads (i, j), then the diagonal; blocks that
+        symmetric storage does not keep point one past the end (``n_vert·K``).
+    offsets: when the pattern is banded, the K stored column offsets ``(0, o_1, …)``, all
+        ≥ 0 (symmetric storage, module docstring), else ``None`` (static).
     """
 
     cols: Int[Array, "K n_vert"]
@@ -65,11 +74,14 @@ def build_structure(faces: np.ndarray, bend_quads: np.ndarray, n_vert: int) -> B
     uniq_offs = np.unique(offs)
     counts = np.bincount(urow, minlength=n_vert)
     if len(uniq_offs) <= 32 and len(uniq_offs) * n_vert <= 4 * len(uniq):
-        K = len(uniq_offs)
-        k_of = np.searchsorted(uniq_offs, offs)
-        cols = diag[None, :] + uniq_offs[:, None]
-        cols = np.where((cols >= 0) & (cols < n_vert), cols, diag[None, :])
-        offsets = tuple(int(o) for o in uniq_offs)
+        # The pattern is symmetric (pairs come from whole element matrices), so the
+        # offsets are too: keep o ≥ 0 only; blocks below the diagonal are dropped.
+        half = uniq_offs[uniq_offs >= 0]
+        K = len(half)
+        k_of = np.where(offs >= 0, np.searchsorted(half, offs), -1)
+        cols = diag[None, :] + half[:, None]
+        cols = np.where(cols < n_vert, cols, diag[None, :])
+        offsets = tuple(int(o) for o in half)
     else:
         K = int(counts.max())
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -77,7 +89,7 @@ def build_structure(faces: np.ndarray, bend_quads: np.ndarray, n_vert: int) -> B
         cols = np.repeat(diag[None, :], K, axis=0)
         cols[k_of, urow] = ucol
         offsets = None
-    slot = urow * K + k_of
+    slot = np.where(k_of >= 0, urow * K + k_of, n_vert * K)
     diag_k = k_of[np.searchsorted(uniq, diag * n_vert + diag)]
     return BlockStructure(cols=jnp.asarray(cols, dtype=jnp.int32),
                           diag_k=jnp.asarray(diag_k, dtype=jnp.int32),
@@ -105,8 +117,9 @@ def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, ben
                 parts.append(lay.to_elements(L, M[i][j]).reshape(9, -1).T)
     parts.append(diag.reshape(9, n).T)
     vals = jnp.concatenate(parts)
-    flat = jnp.zeros((n * K, 9), vals.dtype).at[structure.scatter_index].add(vals)
-    return flat.reshape(n, K, 3, 3).transpose(1, 2, 3, 0)
+    # One spare row receives the blocks symmetric storage does not keep.
+    flat = jnp.zeros((n * K + 1, 9), vals.dtype).at[structure.scatter_index].add(vals)
+    return flat[:-1].reshape(n, K, 3, 3).transpose(1, 2, 3, 0)
 
 
 def _assemble_stencil(structure, diag, families):
@@ -115,6 +128,8 @@ def _assemble_stencil(structure, diag, families):
     k_of = {o: k for k, o in enumerate(offsets)}
     lo = max(max(0, -min(min(d) for d in L.deltas)) for _, L in families)
     hi = max(max(0, max(max(d) for d in L.deltas)) for _, L in families)
+    # The accumulators' padding rows (before row 0, after row n − 1) collect the blocks
+    # of invalid stencil slots (zeroed) and are cut off.
     acc = [jnp.zeros((3, 3, n + lo + hi), diag.dtype) for _ in offsets]
     for M, L in families:
         # Unstacked by group (its transpose is a stack, not zero-padded slices).
@@ -122,6 +137,8 @@ def _assemble_stencil(structure, diag, families):
         for g, d in enumerate(L.deltas):
             for i in range(L.m):
                 for j in range(L.m):
+                    if d[j] < d[i]:
+                        continue  # below the diagonal: the stored mirror is block (j, i)
                     k = k_of[d[j] - d[i]]
                     Mg = jnp.where(L.valid[g], per_group[i][j][g], 0.0)
                     acc[k] = acc[k].at[:, :, lo + d[i]: lo + d[i] + n].add(Mg)
@@ -131,7 +148,7 @@ def _assemble_stencil(structure, diag, families):
 
 def matvec(structure: BlockStructure, blocks: Float[Array, "K 3 3 n_vert"],
            x: Float[Array, "3 n_vert"]) -> Float[Array, "3 n_vert"]:
-    """y_i = Σ_k A[i, k] x[cols[k, i]], with x and y as ``(3, n_vert)`` component rows."""
+    """y = A x, with x and y as ``(3, n_vert)`` component rows."""
     return matvec_cols(structure.cols, structure.offsets, blocks, x)
 
 
@@ -140,20 +157,29 @@ def shifted(cols, offsets, x):
     n = x.shape[-1]
     if offsets is None:
         return lambda k: x[..., cols[k]]
-    lo, hi = -min(offsets + (0,)), max(offsets + (0,))
-    pad = [(0, 0)] * (x.ndim - 1) + [(lo, hi)]
+    pad = [(0, 0)] * (x.ndim - 1) + [(0, max(offsets))]
     xp = jnp.pad(x, pad)
     # Out-of-range neighbours have zero blocks, so padding values never matter.
-    return lambda k: xp[..., lo + offsets[k]: lo + offsets[k] + n]
+    return lambda k: xp[..., offsets[k]: offsets[k] + n]
 
 
 def matvec_cols(cols, offsets, blocks, x):
-    """:func:`matvec` from the raw pattern: ``cols (K, n)`` and the banded ``offsets``."""
+    """:func:`matvec` from the raw pattern: ``cols (K, n)`` and the banded ``offsets``.
+
+    Padded ELL: y_i = Σ_k A[i, k] x[cols[k, i]]. Banded (symmetric storage):
+    y_i = Σ_k B_k,i x_{i+o_k} + Σ_{o_k > 0} B_k,i−o_kᵀ x_{i−o_k}, B_k = ``blocks[k]``.
+    """
     col = shifted(cols, offsets, x)
     y = jnp.zeros_like(x)
+    n = x.shape[-1]
     for k in range(cols.shape[0]):
+        B = blocks[k]
         xk = col(k)
-        y = y + blocks[k, :, 0] * xk[0] + blocks[k, :, 1] * xk[1] + blocks[k, :, 2] * xk[2]
+        y = y + B[:, 0] * xk[0] + B[:, 1] * xk[1] + B[:, 2] * xk[2]
+        if offsets is not None and offsets[k] > 0:
+            o = offsets[k]
+            t = B[0] * x[0] + B[1] * x[1] + B[2] * x[2]  # (B_k,r)ᵀ x_r, lands on row r + o
+            y = y + jnp.pad(t, [(0, 0)] * (t.ndim - 1) + [(o, 0)])[..., :n]
     return y
 
 
@@ -171,5 +197,8 @@ def to_dense(structure: BlockStructure, blocks) -> np.ndarray:
     A = np.zeros((3 * n, 3 * n))
     for i in range(n):
         for k in range(K):
-            A[3 * i:3 * i + 3, 3 * cols[k, i]:3 * cols[k, i] + 3] += blocks[k, :, :, i]
+            j = cols[k, i]
+            A[3 * i:3 * i + 3, 3 * j:3 * j + 3] += blocks[k, :, :, i]
+            if structure.offsets is not None and structure.offsets[k] > 0 and j != i:
+                A[3 * j:3 * j + 3, 3 * i:3 * i + 3] += blocks[k, :, :, i].T
     return A
