@@ -65,7 +65,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from . import layout as lay
@@ -112,8 +111,8 @@ class ElementTerms(NamedTuple):
         solve's velocity Jacobian D, so ``f_damp = D v`` (:func:`clothjax.step.step` uses it).
     tri, bend: :class:`TriangleFactors`, :class:`BendFactors` (in the model's layouts).
     e_stretch, e_shear, e_bend: element energies (J), in the model's layouts.
-    finite: ``(len(FORCE_TERMS),)`` bool, whether each force term is finite everywhere
-        (evaluated term by term only when the total force is not finite).
+    finite: whether the total force f is finite everywhere (:func:`force_terms_finite`
+        says which term is not).
     """
 
     f: Float[Array, "n_vert 3"]
@@ -123,7 +122,7 @@ class ElementTerms(NamedTuple):
     e_stretch: Array
     e_shear: Array
     e_bend: Array
-    finite: Bool[Array, " 6"]
+    finite: Bool[Array, ""]
 
 
 def vertex_masses(mesh, params) -> Float[Array, " n_vert"]:
@@ -376,11 +375,9 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
     f_damp = f_both[:, 3:]
     f = f_both[:, :3] + f_damp + f_g
     # A non-finite term makes the summed force non-finite (NaN and ±Inf propagate through
-    # the sums), so the per-term flags, which name the exploding term, are only evaluated
-    # when f is not finite: checking every element array each step cost ~10 % of a step.
-    finite = lax.cond(jnp.all(jnp.isfinite(f)),
-                      lambda: jnp.ones(len(FORCE_TERMS), bool),
-                      lambda: _term_flags(model, params, x, v))
+    # the sums), so one check of f suffices here; :func:`force_terms_finite` names the
+    # exploding term afterwards (checking every element array each step cost ~10 % of a step).
+    finite = jnp.all(jnp.isfinite(f))
     C_u, C_v, C_s = tf.C
     return ElementTerms(f=f, f_damp=f_damp, tri=tf, bend=bf,
                         e_stretch=lay.mask(TL, 0.5 * params.k_stretch * (C_u**2 + C_v**2)),
@@ -388,8 +385,8 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
                         e_bend=lay.mask(BL, 0.5 * params.k_bend * bf.theta**2), finite=finite)
 
 
-def _term_flags(model, params, x, v):
-    """Whether each of :data:`FORCE_TERMS` is finite everywhere, ``(6,)`` bool."""
+def force_terms_finite(model, params, x, v) -> Bool[Array, " 6"]:
+    """Whether each of :data:`FORCE_TERMS` is finite everywhere at ``(x, v)``, ``(6,)`` bool."""
     _, _, (f_st, f_sh, f_dt, f_dr, f_b, f_db) = _force_terms(model, params, x, v, False)
     f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
     allf = lambda a: jnp.all(jnp.isfinite(a))

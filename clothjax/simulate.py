@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .forces import FORCE_TERMS, force_terms_finite
 from .model import ClothModel, Control, State, no_control
 from .mpcg import SOLUTION_NAME
 from .params import ClothParams
@@ -66,12 +67,13 @@ def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
     # A solve whose residual ends above its starting value (relative residual > 1) has broken
     # down (an indefinite system); its result is discarded like a non-finite one.
     solved = stats.cg_residual <= 1.0
+    forces_ok = stats.forces_finite
     ok = (jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v))
-          & jnp.all(stats.finite_terms) & solved)
+          & forces_ok & stats.solve_finite & solved)
     already = carry.failed_step >= 0
-    first_bad = jnp.argmin(stats.finite_terms)  # first False; all True -> points at 0
-    term = jnp.where(jnp.all(stats.finite_terms), FAILURE_TERMS.index("linear solve"), first_bad)
-    code = jnp.where(jnp.all(stats.finite_terms) & ~solved, SOLVE_FAILED, NONFINITE)
+    # Which force term exploded is worked out once, after the rollout (_name_failed_term).
+    term = jnp.where(forces_ok, FAILURE_TERMS.index("linear solve"), _FORCE_TERM_PENDING)
+    code = jnp.where(forces_ok & ~solved, SOLVE_FAILED, NONFINITE)
     newly = ~ok & ~already
     keep = ~ok | already
     state = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), carry.state, new)
@@ -80,6 +82,19 @@ def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
                   failed_term=jnp.where(newly, term, carry.failed_term),
                   result=jnp.where(newly, code, carry.result),
                   n_done=carry.n_done + 1), stats
+
+
+_FORCE_TERM_PENDING = -2
+
+
+def _name_failed_term(model, params, carry: _Carry) -> _Carry:
+    """Resolve a failure in the forces to the first non-finite term of FAILURE_TERMS. The
+    state is frozen at the start of the failing step, where the forces were evaluated."""
+    pending = carry.failed_term == _FORCE_TERM_PENDING
+    flags = jax.lax.cond(pending, lambda: force_terms_finite(model, params, carry.state.x, carry.state.v),
+                         lambda: jnp.ones(len(FORCE_TERMS), bool))
+    named = jnp.where(jnp.all(flags), FAILURE_TERMS.index("linear solve"), jnp.argmin(flags))
+    return eqx.tree_at(lambda c: c.failed_term, carry, jnp.where(pending, named, carry.failed_term))
 
 
 def _largest_divisor_at_most(n: int, k: int) -> int:
@@ -118,6 +133,7 @@ def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, che
 
         carry, out = jax.lax.scan(chunk_body, carry, None, length=n_frames // chunk)
         out = jax.tree_util.tree_map(lambda a: a.reshape((n_frames,) + a.shape[2:]), out)
+    carry = _name_failed_term(model, params, carry)
     xs, vs, ts, stats = out
     stats = jax.tree_util.tree_map(lambda a: a.reshape((n_frames * substeps,) + a.shape[2:]), stats)
     return Rollout(times=ts, x=xs, v=vs, stats=stats, final_state=carry.state, result=carry.result,

@@ -82,7 +82,8 @@ class StepStats(eqx.Module):
     cg_converged: Bool[Array, ""]
     n_contacts: Int[Array, ""]
     max_stretch_change: Float[Array, ""]
-    finite_terms: Bool[Array, " 7"]
+    forces_finite: Bool[Array, ""]
+    solve_finite: Bool[Array, ""]
 
     @property
     def e_total(self):
@@ -204,7 +205,7 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
         cg_iterations=info.iterations, cg_residual=info.residual,
         cg_converged=info.converged, n_contacts=jnp.sum(contact),
         max_stretch_change=dstretch,
-        finite_terms=jnp.concatenate([terms.finite, solve_ok[None]]),
+        forces_finite=terms.finite, solve_finite=solve_ok,
     )
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
                       has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv,

@@ -1,5 +1,6 @@
 """Rollouts: frames, handles, pins, failure codes, vmap, saving."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,6 +66,30 @@ def test_throw_false_returns_codes_and_vmap_isolates_bad_walker():
     assert np.all(np.isfinite(np.asarray(out.x[0])))
     # the bad walker's state is frozen at its last finite value
     np.testing.assert_allclose(np.asarray(out.x[1, -1]), bad)
+
+
+@pytest.mark.parametrize("term", ["stretch", "damping", "linear solve"])
+def test_failed_term_is_named_from_the_frozen_state(term):
+    # A failure in the forces is attributed after the rollout, at the state frozen at the
+    # start of the failing step; a failure with finite forces is the linear solve's.
+    from clothjax.simulate import _FORCE_TERM_PENDING, _Carry, _name_failed_term
+
+    model = cj.make_model(MESH, pins=TOP)
+    x, v = np.asarray(MESH.x_rest).copy(), np.zeros((MESH.n_vertices, 3))
+    if term == "stretch":
+        x[1] = x[0]
+    elif term == "damping":
+        v[5] = [0.0, 0.0, np.inf]                 # damping is the first term it reaches
+    flags = cj.forces.force_terms_finite(model, cj.ClothParams(), jnp.asarray(x), jnp.asarray(v))
+    assert bool(np.all(flags)) == (term == "linear solve")
+    carry = _Carry(state=cj.initial_state(model, x=x, v=v), failed_step=jnp.asarray(7),
+                   failed_term=jnp.asarray(_FORCE_TERM_PENDING), result=jnp.asarray(cj.NONFINITE),
+                   n_done=jnp.asarray(9))
+    named = _name_failed_term(model, cj.ClothParams(), carry)
+    assert cj.results.FAILURE_TERMS[int(named.failed_term)] == term
+    # an already-named failure is left alone
+    done = eqx.tree_at(lambda c: c.failed_term, carry, jnp.asarray(0))
+    assert int(_name_failed_term(model, cj.ClothParams(), done).failed_term) == 0
 
 
 def test_bad_arguments_are_rejected():
