@@ -1,5 +1,6 @@
 """MPCG against a dense solve, and every constraint type."""
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -118,3 +119,43 @@ def test_damping_forces_are_the_velocity_jacobian_times_v(permute, jacobian):
     Dv = -forces.element_product((model.tri_layout, model.bend_layout), terms.tri, terms.bend, p, v,
                                  k_weight=0.0, d_weight=1.0, jacobian=jacobian)
     np.testing.assert_allclose(np.asarray(terms.f_damp), np.asarray(Dv), atol=1e-12 * np.abs(Dv).max())
+
+
+@pytest.mark.parametrize("jacobian", ["exact", "projected"])
+def test_banded_storage_keeps_the_upper_half(jacobian):
+    """On a grid only the slots of offsets ≥ 0 are stored; the stencil assembly and the
+    general scatter assembly (which drops the blocks below the diagonal) fill them alike,
+    the matrix they stand for is symmetric, and the product agrees with it."""
+    from clothjax.layout import build_layout
+
+    mesh, x = perturbed_grid(4, 3)
+    model = cj.make_model(mesh)
+    st = model.structure
+    assert st.offsets is not None and st.offsets[0] == 0 and all(o > 0 for o in st.offsets[1:])
+    assert st.width == 7     # of the 13 offsets a grid with bending couples
+    p = cj.ClothParams()
+    m = cj.vertex_masses(mesh, p)
+
+    def assembled(model, tri_layout, bend_layout):
+        terms = forces.element_terms(model, p, jnp.asarray(x), jnp.zeros_like(jnp.asarray(x)))
+        return sparse.assemble(model.structure, jnp.eye(3)[:, :, None] * m,
+                               forces.triangle_blocks(terms.tri, p, 2.5e-5, 5e-3, jacobian=jacobian),
+                               forces.bend_blocks(terms.bend, p, 2.5e-5, 5e-3, jacobian=jacobian),
+                               tri_layout, bend_layout)
+
+    stencil = assembled(model, model.tri_layout, model.bend_layout)
+    assert model.tri_layout.is_stencil
+    # The same banded structure with index (gather/scatter) element layouts.
+    x_flat = np.zeros((mesh.n_vertices, 3))
+    TL = build_layout(np.asarray(mesh.faces), mesh.n_vertices, x_flat, banded=False)
+    BL = build_layout(np.asarray(mesh.bend_quads), mesh.n_vertices, x_flat, banded=False)
+    indexed = eqx.tree_at(lambda md: (md.tri_layout, md.bend_layout, md.tri_duv_inv, md.tri_area), model,
+                          (TL, BL, mesh.tri_duv_inv, mesh.tri_area))
+    assert not indexed.tri_layout.is_stencil and indexed.structure.offsets is not None
+    scatter = assembled(indexed, TL, BL)
+    np.testing.assert_allclose(np.asarray(scatter), np.asarray(stencil), atol=1e-14)
+    A = sparse.to_dense(st, stencil)
+    np.testing.assert_allclose(A, A.T, rtol=0, atol=1e-15 * np.abs(A).max())
+    u = np.random.default_rng(2).standard_normal((3, mesh.n_vertices))
+    np.testing.assert_allclose(np.asarray(sparse.matvec(st, stencil, jnp.asarray(u))).T.ravel(),
+                               A @ u.T.ravel(), atol=1e-13 * np.abs(A).max())
