@@ -367,8 +367,7 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
     """
     n = x.shape[0]
     TL, BL = model.tri_layout, model.bend_layout
-    tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db) = _force_terms(model, params, x, v, bend_hessian)
-    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+    tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g) = _force_terms(model, params, x, v, bend_hessian)
     # Elastic and damping parts scattered together, as 6 components per vertex.
     cat = lambda a, b: jnp.concatenate([a, b], axis=1)
     f_both = lay.scatter(TL, cat(f_st + f_sh, f_dt + f_dr), n) + lay.scatter(BL, cat(f_b, f_db), n)
@@ -387,15 +386,14 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
 
 def force_terms_finite(model, params, x, v) -> Bool[Array, " 6"]:
     """Whether each of :data:`FORCE_TERMS` is finite everywhere at ``(x, v)``, ``(6,)`` bool."""
-    _, _, (f_st, f_sh, f_dt, f_dr, f_b, f_db) = _force_terms(model, params, x, v, False)
-    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+    _, _, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g) = _force_terms(model, params, x, v, False)
     allf = lambda a: jnp.all(jnp.isfinite(a))
     return jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr), allf(f_g)])
 
 
 def _force_terms(model, params, x, v, bend_hessian):
-    """Factors and masked element forces (stretch, shear, stretch/shear damping, drag, bend,
-    bend damping), in the model's element layouts."""
+    """Factors, masked element forces (stretch, shear, stretch/shear damping, drag, bend,
+    bend damping) in the model's element layouts, and the vertex gravity forces."""
     TL, BL = model.tri_layout, model.bend_layout
     tf = triangle_factors(lay.gather(TL, x), model.tri_duv_inv, model.tri_area, params,
                           model.area_scaling)
@@ -418,7 +416,8 @@ def _force_terms(model, params, x, v, bend_hessian):
 
     f_st, f_sh, f_dt, f_dr = (lay.mask(TL, c) for c in (f_st, f_sh, f_dt, f_dr))
     f_b, f_db = lay.mask(BL, f_b), lay.mask(BL, f_db)
-    return tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db)
+    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+    return tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g)
 
 
 def element_energies(mesh, params, x, area_scaling: str = "sqrt"):

@@ -68,8 +68,8 @@ def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
     # down (an indefinite system); its result is discarded like a non-finite one.
     solved = stats.cg_residual <= 1.0
     forces_ok = stats.forces_finite
-    ok = (jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v))
-          & forces_ok & stats.solve_finite & solved)
+    # new.v = v + Δv (v finite), so a non-finite solve shows in new.v.
+    ok = (jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v)) & forces_ok & solved)
     already = carry.failed_step >= 0
     # Which force term exploded is worked out once, after the rollout (_name_failed_term).
     term = jnp.where(forces_ok, FAILURE_TERMS.index("linear solve"), _FORCE_TERM_PENDING)

@@ -83,7 +83,6 @@ class StepStats(eqx.Module):
     n_contacts: Int[Array, ""]
     max_stretch_change: Float[Array, ""]
     forces_finite: Bool[Array, ""]
-    solve_finite: Bool[Array, ""]
 
     @property
     def e_total(self):
@@ -193,9 +192,9 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
         impulse = J_n
     x_new = lin.x_base + lin.c * v_new
 
-    sm = lambda y: stretch_magnitudes(lay.gather(TL, y), model.tri_duv_inv)
-    dstretch = jnp.max(jnp.abs(sm(x_new) - sm(x)))
-    solve_ok = jnp.all(jnp.isfinite(dv))
+    # ‖w_u‖, ‖w_v‖ at x are the triangle factors' lengths (same layout, same formula).
+    stretch_now = jnp.stack([terms.tri.wu_len, terms.tri.wv_len])
+    dstretch = jnp.max(jnp.abs(stretch_magnitudes(lay.gather(TL, x_new), model.tri_duv_inv) - stretch_now))
     stats = StepStats(
         t=state.t,
         e_stretch=jnp.sum(terms.e_stretch), e_shear=jnp.sum(terms.e_shear),
@@ -205,7 +204,7 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
         cg_iterations=info.iterations, cg_residual=info.residual,
         cg_converged=info.converged, n_contacts=jnp.sum(contact),
         max_stretch_change=dstretch,
-        forces_finite=terms.finite, solve_finite=solve_ok,
+        forces_finite=terms.finite,
     )
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
                       has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv,
