@@ -2,7 +2,7 @@
 
     python -m benchmarks.hanging66 [--repeats 3] [--steps 200] [--jacobian exact|projected]
                                    [--parts forward,grad,jacfwd,vmap] [--json out.json]
-                                   [--cpu-cores 1]
+                                   [--cpu-cores 1] [--derivative-cg-tol 1e-6] [--checkpoint-every 2]
 
 Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
 z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
@@ -11,6 +11,9 @@ tolerance 1e-2 (max 1,500); 200 steps from rest; float64 on the CPU. ``--jacobia
 picks the implicit system's Jacobian (``SolverConfig.jacobian``; default exact).
 ``--cpu-cores`` is how many cores XLA may use (:func:`clothjax.cpu.use_cpu_cores`; default 1,
 which is faster than 2 on the 2-vCPU development machine; ``0`` keeps them all).
+``--derivative-cg-tol`` is ``SolverConfig.derivative_cg_tol`` for the grad and jacfwd parts
+(default: the SolverConfig default), and ``--checkpoint-every`` the loss rollout's
+``checkpoint_every`` in frames of 10 steps (default 2; ``0``: each step rematerialised, no chunks).
 
 Each part runs in a fresh subprocess so its compile time and peak memory (max RSS)
 are its own. Parts:
@@ -71,25 +74,27 @@ def part_forward(steps, repeats, jacobian):
             "stable": bool(int(out.result) == 0), "steps": steps}
 
 
-def _loss_fn(cj, model, steps, jacobian):
+def _loss_fn(cj, model, steps, jacobian, derivative_cg_tol, checkpoint_every):
     import jax.numpy as jnp
 
     s0 = cj.initial_state(model)
-    cfg = cj.SolverConfig(jacobian=jacobian)
+    cfg = cj.SolverConfig(jacobian=jacobian, derivative_cg_tol=derivative_cg_tol)
 
     def loss(params):
-        out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10, checkpoint_every=2,
-                          solver=cfg)
+        out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10,
+                          checkpoint_every=checkpoint_every or None, solver=cfg)
         return jnp.mean(out.x[:, :, 2] ** 2)
 
     return loss
 
 
-def part_grad(steps, repeats, mode, jacobian):
+def part_grad(steps, repeats, mode, jacobian, derivative_cg_tol, checkpoint_every):
     import jax
 
+    from clothjax.params import PARAM_FIELDS
+
     cj, mesh, model = _scene()
-    loss = _loss_fn(cj, model, steps, jacobian)
+    loss = _loss_fn(cj, model, steps, jacobian, derivative_cg_tol, checkpoint_every)
     params = cj.ClothParams()
     fwd = jax.jit(loss)
     der = jax.jit(jax.grad(loss) if mode == "grad" else jax.jacfwd(loss))
@@ -106,7 +111,9 @@ def part_grad(steps, repeats, mode, jacobian):
     return {"forward_s": tf, f"{mode}_s": tg, "forward_s_median": float(np.median(tf)),
             f"{mode}_s_median": float(np.median(tg)),
             "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
-            "all_finite": bool(np.all(np.isfinite(leaves))), "steps": steps}
+            "all_finite": bool(np.all(np.isfinite(leaves))), "steps": steps,
+            "derivative_cg_tol": derivative_cg_tol, "checkpoint_every": checkpoint_every,
+            "gradient": {k: float(getattr(g, k)) for k in PARAM_FIELDS}}
 
 
 def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):
@@ -133,7 +140,8 @@ def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):
 def _run_part(name, args):
     cmd = [sys.executable, "-m", "benchmarks.hanging66", "--part", name, "--repeats", str(args.repeats),
            "--steps", str(args.steps), "--grad-steps", str(args.grad_steps), "--jacobian", args.jacobian,
-           "--cpu-cores", str(args.cpu_cores)]
+           "--cpu-cores", str(args.cpu_cores), "--derivative-cg-tol", str(args.derivative_cg_tol),
+           "--checkpoint-every", str(args.checkpoint_every)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"benchmark part {name} failed:\n{res.stderr[-3000:]}")
@@ -150,7 +158,15 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--jacobian", choices=["exact", "projected"], default="exact")
     ap.add_argument("--cpu-cores", type=int, default=1)
+    ap.add_argument("--derivative-cg-tol", type=float, default=None)
+    ap.add_argument("--checkpoint-every", type=int, default=2)
     args = ap.parse_args(argv)
+    if args.derivative_cg_tol is None:
+        from clothjax.step import SolverConfig
+
+        args.derivative_cg_tol = SolverConfig().derivative_cg_tol
+    if args.checkpoint_every < 0:
+        ap.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.part:
         import jax
 
@@ -163,7 +179,8 @@ def main(argv=None):
         elif args.part == "vmap":
             out = part_vmap(args.repeats, args.jacobian)
         else:
-            out = part_grad(args.grad_steps, args.repeats, args.part, args.jacobian)
+            out = part_grad(args.grad_steps, args.repeats, args.part, args.jacobian,
+                            args.derivative_cg_tol, args.checkpoint_every)
         out["jacobian"] = args.jacobian
         out["cpu_cores"] = len(cores)
         out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

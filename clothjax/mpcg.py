@@ -20,8 +20,12 @@ over B&W's diagonal of A). The iteration starts from a guess (the previous step'
 Differentiation is implicit: a ``jax.custom_jvp`` gives the tangent
 dΔv = dz + Â⁻¹ S (db − A dz − dA Δv) (S is piecewise constant), solved by a
 cold-started PCG inside ``lax.custom_linear_solve(symmetric=True)``, which JAX can
-transpose for reverse mode. The caller may pass A also as a matrix-free product in
-differentiable arguments (``product=``); dA·Δv is then that product's tangent at fixed Δv,
+transpose for reverse mode. These derivative solves have their own tolerance
+(``derivative_tol``), tighter than the forward's: their errors accumulate over a rollout,
+and at the forward's ε = 0.01 a 100-step gradient can have the wrong sign (see
+:class:`clothjax.step.SolverConfig`). One that stops short of its tolerance at ``max_iter``
+returns NaN, so a derivative is never silently wrong. The caller may pass A also as a
+matrix-free product in differentiable arguments (``product=``); dA·Δv is then that product's tangent at fixed Δv,
 and the assembled blocks are constants of the solve: in reverse mode only the O(m)
 product per element is transposed, not the O(m²) block assembly (measured on a 33²
 rollout: gradient 8.5× → 5.9× the forward time). CG iterations are never unrolled or differentiated.
@@ -143,7 +147,7 @@ def _operators(pattern, blocks, S9, P9):
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _solve(offsets, options, product_fn, cols, diag_k, blocks, b, z, S9, P9, guess, product_args):
-    tol, max_iter, method = options
+    tol, max_iter, method, _ = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
     rhs = _filter_rhs(S9, b - A(z))
     if method == "dense":
@@ -160,7 +164,7 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     dv, info = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
-    tol, max_iter, method = options
+    _, max_iter, method, derivative_tol = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
     if product_fn is None:
         dA_dv = matvec_cols(cols, offsets, d_blocks, dv)
@@ -173,7 +177,8 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     def solve(o, r):
         if method == "dense":
             return _dense_solve(o, r)[0]
-        return pcg(o, r, precond, jnp.zeros_like(r), tol=tol, max_iter=max_iter)[0]
+        y, d_info = pcg(o, r, precond, jnp.zeros_like(r), tol=derivative_tol, max_iter=max_iter)
+        return jnp.where(d_info.converged, y, jnp.nan)
 
     dy = lax.custom_linear_solve(op, t_rhs, solve, symmetric=True)
     zero_info = CGInfo(np.zeros((), jax.dtypes.float0), jnp.zeros_like(info.residual),
@@ -182,7 +187,8 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
 
 
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
-                   max_iter: int = 1500, method: str = "mpcg", product=None):
+                   derivative_tol: float | None = None, max_iter: int = 1500,
+                   method: str = "mpcg", product=None):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
@@ -191,6 +197,8 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         S: ``(n, 3, 3)`` constraint filters. z: ``(n, 3)`` prescribed changes, S z = 0.
         guess: ``(n, 3)`` starting guess for Δv (default 0).
         tol, max_iter: the MPCG tolerance (relative, B&W's ε) and iteration cap.
+        derivative_tol: the tolerance of the tangent and cotangent solves (default ``tol``);
+            one that is not met within ``max_iter`` iterations makes the derivative NaN.
         method: ``"mpcg"`` or ``"dense"`` (direct solve; tiny meshes and tests only).
         product: optional ``(fn, args)`` with ``fn(args, u) = A u`` for ``u (n, 3)``, the same
             matrix as ``blocks`` written matrix-free in terms of the differentiable ``args``.
@@ -212,7 +220,10 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     product_fn, product_args = (None, None) if product is None else product
     if product is not None:
         blocks = lax.stop_gradient(blocks)
-    dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method), product_fn, structure.cols,
+    d_tol = float(tol if derivative_tol is None else derivative_tol)
+    if not (0 < d_tol < 1):
+        raise ValueError(f"filtered_solve: derivative_tol must be in (0, 1), got {derivative_tol!r}")
+    dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol), product_fn, structure.cols,
                       structure.diag_k, blocks, b.T, z.T,
                       S9, lax.stop_gradient(P9), guess.T, product_args)
     return dv.T.reshape(n, 3), info

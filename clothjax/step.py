@@ -36,6 +36,19 @@ class SolverConfig:
         w = 1 (linear extrapolation) is worse (54.7 vs 44.1 over 100 steps): it doubles the
         previous solves' tolerance-level errors. The guess changes where CG starts, not what it
         converges to (within ``cg_tol``).
+    derivative_cg_tol: MPCG relative tolerance of the tangent (forward-mode) and cotangent
+        (reverse-mode) solves of each step; they run at ``min(cg_tol, derivative_cg_tol)``.
+        They start cold (from 0) and their errors add up over a rollout's steps, so they need
+        a tighter tolerance than the forward solve: on hanging66's 100-step loss, solving them
+        at the forward's 0.01 gave ∂L/∂k_bend = −0.84 with chunked checkpointing and +0.19
+        without, against +0.144 and +0.140 converged; at 1e-4 every component was within
+        0.4 %, at the default 1e-6 within 2e-4 (benchmarks/RESULTS.md). This bounds the error
+        of the derivative solves only: the derivative is that of the exact implicit step along
+        the trajectory the forward solves computed, and with a loose ``cg_tol`` that trajectory,
+        and so the gradient of weakly identified parameters such as the bend constants, can
+        differ a lot from a converged one. A derivative solve that does not reach its
+        tolerance within ``cg_max_iter`` iterations makes the derivative NaN rather than
+        silently wrong.
     jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
         semi-definite part only, so the implicit system is SPD for any state and step:
         robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
@@ -48,6 +61,7 @@ class SolverConfig:
     method: str = "mpcg"
     jacobian: str = "exact"
     guess_extrapolation: float = 0.5
+    derivative_cg_tol: float = 1e-6
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -56,6 +70,9 @@ class SolverConfig:
             raise ValueError(f"SolverConfig.cg_tol must be in (0, 1), got {self.cg_tol!r}")
         if int(self.cg_max_iter) != self.cg_max_iter or self.cg_max_iter < 1:
             raise ValueError(f"SolverConfig.cg_max_iter must be a positive integer, got {self.cg_max_iter!r}")
+        if not (0 < self.derivative_cg_tol < 1):
+            raise ValueError("SolverConfig.derivative_cg_tol must be in (0, 1), "
+                             f"got {self.derivative_cg_tol!r}")
         if self.method not in ("mpcg", "dense"):
             raise ValueError(f"SolverConfig.method must be 'mpcg' or 'dense', got {self.method!r}")
         if not (0.0 <= self.guess_extrapolation <= 1.0):
@@ -178,6 +195,7 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
     dv, info = filtered_solve(st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
+                              derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol),
                               max_iter=cfg.cg_max_iter, method=cfg.method, product=product)
     v_new = v + dv
     impulse = jnp.zeros_like(m)

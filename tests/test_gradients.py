@@ -10,6 +10,8 @@ import pytest
 import clothjax as cj
 from clothjax.params import PARAM_FIELDS
 
+from .helpers import perturbed_grid
+
 N = 3
 MESH = cj.grid_mesh(N, N, 0.3, 0.3)
 MODEL = cj.make_model(MESH, pins=[N * (N + 1), (N + 1) * (N + 1) - 1])
@@ -72,3 +74,37 @@ def test_checkpointed_rollout_gives_the_same_gradient():
     g2 = jax.grad(loss_ck)(P0)
     for name in PARAM_FIELDS:
         np.testing.assert_allclose(float(getattr(g2, name)), float(getattr(g1, name)), rtol=1e-10)
+
+
+
+# A 5×5 cloth hanging from its top corners at the forward's default MPCG tolerance (0.01).
+# Its vertices are shuffled: the general (index) layout compiles faster than the stencil one.
+_HANG_MESH = perturbed_grid(5, 5, permute=True)[0]
+_uv = np.asarray(_HANG_MESH.uv)
+_top = np.flatnonzero(np.isclose(_uv[:, 1], _uv[:, 1].max()))
+HANG_MODEL = cj.make_model(_HANG_MESH, pins=[_top[np.argmin(_uv[_top, 0])], _top[np.argmax(_uv[_top, 0])]])
+
+
+def _hang_loss(params, solver):
+    out = cj.simulate(HANG_MODEL, params, cj.initial_state(HANG_MODEL), dt=5e-3, n_frames=6,
+                      substeps=5, solver=solver)
+    return jnp.mean(out.x[:, :, 2] ** 2)
+
+
+def test_rollout_gradient_at_the_default_tolerances_is_converged():
+    # The derivative solves start cold and their errors add up over the 30 steps. Solved at
+    # the forward's 0.01 (the behaviour before SolverConfig.derivative_cg_tol), this gradient
+    # is 27 % off (its k_bend component, −0.00798 against −0.00626); at the default 1e-6 every
+    # component is within 2e-5.
+    P = cj.ClothParams()
+    ref = jax.grad(_hang_loss)(P, cj.SolverConfig(jacobian="projected", derivative_cg_tol=1e-12))
+    g = jax.grad(_hang_loss)(P, cj.SolverConfig(jacobian="projected"))
+    for name in PARAM_FIELDS:
+        r, a = float(getattr(ref, name)), float(getattr(g, name))
+        assert abs(a - r) <= 1e-4 * abs(r), (name, a, r)
+
+
+@pytest.mark.parametrize("bad", [0.0, 1.0, -1e-6, float("nan")])
+def test_derivative_cg_tol_is_validated(bad):
+    with pytest.raises(ValueError, match="derivative_cg_tol"):
+        cj.SolverConfig(derivative_cg_tol=bad)

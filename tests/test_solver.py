@@ -1,6 +1,7 @@
 """MPCG against a dense solve, and every constraint type."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -85,6 +86,36 @@ def test_non_convergence_is_reported():
     dv, info = filtered_solve(model.structure, blocks, jnp.asarray(b), jnp.asarray(S),
                               jnp.zeros((n, 3)), tol=1e-12, max_iter=2)
     assert int(info.iterations) == 2 and not bool(info.converged) and float(info.residual) > 1e-12
+
+
+def _solve_dot(b, c, derivative_tol, max_iter, structure, blocks, S):
+    n = b.shape[0]
+    dv, _ = filtered_solve(structure, blocks, b, S, jnp.zeros((n, 3)), tol=0.5,
+                           derivative_tol=derivative_tol, max_iter=max_iter)
+    return jnp.sum(dv * c)
+
+
+def test_derivative_solves_use_their_own_tolerance_and_flag_non_convergence():
+    model, blocks, b = _system()
+    n = model.n_vertices
+    S = jnp.tile(jnp.eye(3), (n, 1, 1))
+    A = sparse.to_dense(model.structure, blocks)
+    c = jnp.asarray(np.random.default_rng(2).standard_normal((n, 3)))
+    args = (model.structure, blocks, S)
+    # cᵀΔv(b) with Δv = A⁻¹b: its gradient is A⁻ᵀc = A⁻¹c. The forward solve is loose (0.5);
+    # the derivative solves run at their own tolerance.
+    exact = np.linalg.solve(A, np.asarray(c).ravel()).reshape(n, 3)
+    g = jax.grad(_solve_dot)(jnp.asarray(b), c, 1e-12, 500, *args)
+    np.testing.assert_allclose(np.asarray(g), exact, rtol=1e-8, atol=1e-10 * np.abs(exact).max())
+    jvp = jax.jvp(lambda bb: _solve_dot(bb, c, 1e-12, 500, *args), (jnp.asarray(b),), (c,))[1]
+    np.testing.assert_allclose(float(jvp), float(np.sum(exact * np.asarray(c))), rtol=1e-8)
+    loose = jax.grad(_solve_dot)(jnp.asarray(b), c, 0.5, 500, *args)
+    assert np.max(np.abs(np.asarray(loose) - exact)) > 1e-3 * np.abs(exact).max()
+    # A derivative solve stopped by max_iter before its tolerance gives NaN, not a wrong number.
+    short = jax.grad(_solve_dot)(jnp.asarray(b), c, 1e-12, 2, *args)
+    assert np.all(np.isnan(np.asarray(short)))
+    with pytest.raises(ValueError, match="derivative_tol"):
+        filtered_solve(model.structure, blocks, jnp.asarray(b), S, jnp.zeros((n, 3)), derivative_tol=0.0)
 
 
 def test_zero_rhs_gives_zero_without_nan():
