@@ -107,13 +107,13 @@ def part_grad(steps, repeats, mode, jacobian, derivative_cg_tol, checkpoint_ever
         tf += _timed(lambda: fwd(params), 1)[1]
         g, t = _timed(lambda: der(params), 1)
         tg += t
-    leaves = [float(v) for v in jax.tree_util.tree_leaves(g)]
+    gradient = {k: float(getattr(g, k)) for k in PARAM_FIELDS}
     return {"forward_s": tf, f"{mode}_s": tg, "forward_s_median": float(np.median(tf)),
             f"{mode}_s_median": float(np.median(tg)),
             "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
-            "all_finite": bool(np.all(np.isfinite(leaves))), "steps": steps,
+            "all_finite": bool(np.all(np.isfinite(list(gradient.values())))), "steps": steps,
             "derivative_cg_tol": derivative_cg_tol, "checkpoint_every": checkpoint_every,
-            "gradient": {k: float(getattr(g, k)) for k in PARAM_FIELDS}}
+            "gradient": gradient}
 
 
 def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):

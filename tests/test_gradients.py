@@ -76,7 +76,6 @@ def test_checkpointed_rollout_gives_the_same_gradient():
         np.testing.assert_allclose(float(getattr(g2, name)), float(getattr(g1, name)), rtol=1e-10)
 
 
-
 # A 5×5 cloth hanging from its top corners at the forward's default MPCG tolerance (0.01).
 # Its vertices are shuffled: the general (index) layout compiles faster than the stencil one.
 _HANG_MESH = perturbed_grid(5, 5, permute=True)[0]
