@@ -3,6 +3,7 @@
     python -m benchmarks.hanging66 [--repeats 3] [--steps 200] [--jacobian exact|projected]
                                    [--parts forward,grad,jacfwd,vmap] [--json out.json]
                                    [--cpu-cores 1] [--derivative-cg-tol 1e-6] [--checkpoint-every 2]
+                                   [--preconditioner two_level|block_jacobi] [--coarse-aggregates 81]
 
 Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
 z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
@@ -14,6 +15,9 @@ which is faster than 2 on the 2-vCPU development machine; ``0`` keeps them all).
 ``--derivative-cg-tol`` is ``SolverConfig.derivative_cg_tol`` for the grad and jacfwd parts
 (default: the SolverConfig default), and ``--checkpoint-every`` the loss rollout's
 ``checkpoint_every`` in frames of 10 steps (default 2; ``0``: each step rematerialised, no chunks).
+``--preconditioner`` is ``SolverConfig.preconditioner`` and ``--coarse-aggregates`` the model's
+``coarse_aggregates`` (:mod:`clothjax.coarse`), for every part (defaults: the library's; the
+vmap part's 16² cloth then gets no coarse space, hanging66 81).
 
 Each part runs in a fresh subprocess so its compile time and peak memory (max RSS)
 are its own. Parts:
@@ -35,11 +39,12 @@ import time
 import numpy as np
 
 
-def _scene(n=66):
+def _scene(n=66, coarse_aggregates=None):
     import clothjax as cj
 
     mesh = cj.grid_mesh(n, n, 1.0, 1.0)
-    model = cj.make_model(mesh, pins=[n * (n + 1), (n + 1) * (n + 1) - 1])
+    model = cj.make_model(mesh, pins=[n * (n + 1), (n + 1) * (n + 1) - 1],
+                          coarse_aggregates=coarse_aggregates)
     return cj, mesh, model
 
 
@@ -55,12 +60,12 @@ def _timed(f, repeats):
     return out, times
 
 
-def part_forward(steps, repeats, jacobian):
+def part_forward(steps, repeats, solver, coarse_aggregates):
     import jax
 
-    cj, mesh, model = _scene()
+    cj, mesh, model = _scene(coarse_aggregates=coarse_aggregates)
     params, s0 = cj.ClothParams(), cj.initial_state(model)
-    cfg = cj.SolverConfig(jacobian=jacobian)
+    cfg = cj.SolverConfig(**solver)
     run = lambda: cj.simulate(model, params, s0, dt=5e-3, n_frames=steps, substeps=1, solver=cfg)
     t = time.perf_counter()
     out = run()
@@ -71,14 +76,15 @@ def part_forward(steps, repeats, jacobian):
     return {"first_call_s": first, "run_s": times, "ms_per_step_median": 1e3 * float(np.median(times)) / steps,
             "cg_iterations_per_step_mean": float(it.mean()), "cg_iterations_per_step_max": int(it.max()),
             "all_converged": bool(np.all(np.asarray(out.stats.cg_converged))),
-            "stable": bool(int(out.result) == 0), "steps": steps}
+            "stable": bool(int(out.result) == 0), "steps": steps,
+            "coarse_aggregates": model.coarse.n_agg if model.coarse else 0}
 
 
-def _loss_fn(cj, model, steps, jacobian, derivative_cg_tol, checkpoint_every):
+def _loss_fn(cj, model, steps, solver, checkpoint_every):
     import jax.numpy as jnp
 
     s0 = cj.initial_state(model)
-    cfg = cj.SolverConfig(jacobian=jacobian, derivative_cg_tol=derivative_cg_tol)
+    cfg = cj.SolverConfig(**solver)
 
     def loss(params):
         out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10,
@@ -88,13 +94,13 @@ def _loss_fn(cj, model, steps, jacobian, derivative_cg_tol, checkpoint_every):
     return loss
 
 
-def part_grad(steps, repeats, mode, jacobian, derivative_cg_tol, checkpoint_every):
+def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every):
     import jax
 
     from clothjax.params import PARAM_FIELDS
 
-    cj, mesh, model = _scene()
-    loss = _loss_fn(cj, model, steps, jacobian, derivative_cg_tol, checkpoint_every)
+    cj, mesh, model = _scene(coarse_aggregates=coarse_aggregates)
+    loss = _loss_fn(cj, model, steps, solver, checkpoint_every)
     params = cj.ClothParams()
     fwd = jax.jit(loss)
     der = jax.jit(jax.grad(loss) if mode == "grad" else jax.jacfwd(loss))
@@ -112,18 +118,19 @@ def part_grad(steps, repeats, mode, jacobian, derivative_cg_tol, checkpoint_ever
             f"{mode}_s_median": float(np.median(tg)),
             "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
             "all_finite": bool(np.all(np.isfinite(list(gradient.values())))), "steps": steps,
-            "derivative_cg_tol": derivative_cg_tol, "checkpoint_every": checkpoint_every,
+            "derivative_cg_tol": solver["derivative_cg_tol"], "checkpoint_every": checkpoint_every,
+            "coarse_aggregates": model.coarse.n_agg if model.coarse else 0,
             "gradient": gradient}
 
 
-def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):
+def part_vmap(repeats, solver, coarse_aggregates, batch=32, n=16, steps=100):
     import jax
     import jax.numpy as jnp
 
-    cj, mesh, model = _scene(n)
+    cj, mesh, model = _scene(n, coarse_aggregates)
     s0 = cj.initial_state(model)
     ks = jnp.linspace(50.0, 200.0, batch)
-    cfg = cj.SolverConfig(jacobian=jacobian)
+    cfg = cj.SolverConfig(**solver)
     run = lambda k: cj.simulate(model, cj.ClothParams().replace(k_stretch=k), s0, dt=5e-3,
                                 n_frames=steps // 10, substeps=10, throw=False, solver=cfg).x[-1]
     batched = jax.jit(jax.vmap(run))
@@ -134,14 +141,15 @@ def part_vmap(repeats, jacobian, batch=32, n=16, steps=100):
     _, tl = _timed(lambda: [single(k) for k in ks], repeats)
     return {"vmap_s_median": float(np.median(tb)), "loop_s_median": float(np.median(tl)),
             "speedup": float(np.median(tl) / np.median(tb)), "batch": batch, "mesh": f"{n}x{n}",
-            "steps": steps}
+            "steps": steps, "coarse_aggregates": model.coarse.n_agg if model.coarse else 0}
 
 
 def _run_part(name, args):
     cmd = [sys.executable, "-m", "benchmarks.hanging66", "--part", name, "--repeats", str(args.repeats),
            "--steps", str(args.steps), "--grad-steps", str(args.grad_steps), "--jacobian", args.jacobian,
            "--cpu-cores", str(args.cpu_cores), "--derivative-cg-tol", str(args.derivative_cg_tol),
-           "--checkpoint-every", str(args.checkpoint_every)]
+           "--checkpoint-every", str(args.checkpoint_every), "--preconditioner", args.preconditioner,
+           *([] if args.coarse_aggregates is None else ["--coarse-aggregates", str(args.coarse_aggregates)])]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"benchmark part {name} failed:\n{res.stderr[-3000:]}")
@@ -160,11 +168,17 @@ def main(argv=None):
     ap.add_argument("--cpu-cores", type=int, default=1)
     ap.add_argument("--derivative-cg-tol", type=float, default=None)
     ap.add_argument("--checkpoint-every", type=int, default=2)
+    ap.add_argument("--preconditioner", choices=["two_level", "block_jacobi"], default=None)
+    ap.add_argument("--coarse-aggregates", type=int, default=None)
     args = ap.parse_args(argv)
-    if args.derivative_cg_tol is None:
-        from clothjax.step import SolverConfig
+    from clothjax.step import SolverConfig
 
+    if args.derivative_cg_tol is None:
         args.derivative_cg_tol = SolverConfig().derivative_cg_tol
+    if args.preconditioner is None:
+        args.preconditioner = SolverConfig().preconditioner
+    if args.coarse_aggregates is not None and args.coarse_aggregates < 0:
+        ap.error(f"--coarse-aggregates must be >= 0, got {args.coarse_aggregates}")
     if args.checkpoint_every < 0:
         ap.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.part:
@@ -174,14 +188,17 @@ def main(argv=None):
 
         cores = use_cpu_cores(args.cpu_cores or None)
         jax.config.update("jax_enable_x64", True)
+        solver = {"jacobian": args.jacobian, "preconditioner": args.preconditioner,
+                  "derivative_cg_tol": args.derivative_cg_tol}
         if args.part == "forward":
-            out = part_forward(args.steps, args.repeats, args.jacobian)
+            out = part_forward(args.steps, args.repeats, solver, args.coarse_aggregates)
         elif args.part == "vmap":
-            out = part_vmap(args.repeats, args.jacobian)
+            out = part_vmap(args.repeats, solver, args.coarse_aggregates)
         else:
-            out = part_grad(args.grad_steps, args.repeats, args.part, args.jacobian,
-                            args.derivative_cg_tol, args.checkpoint_every)
+            out = part_grad(args.grad_steps, args.repeats, args.part, solver, args.coarse_aggregates,
+                            args.checkpoint_every)
         out["jacobian"] = args.jacobian
+        out["preconditioner"] = args.preconditioner
         out["cpu_cores"] = len(cores)
         out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         print(json.dumps(out))

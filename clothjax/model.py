@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .coarse import CoarseSpace, build_coarse_space, default_aggregates
 from .colliders import Collider
 from .layout import ElementLayout, build_layout, gather_constant
 from .mesh import Mesh
@@ -38,6 +39,8 @@ class ClothModel(eqx.Module):
     area_scaling: ``"sqrt"`` (thesis) or ``"baraff_witkin"`` (static).
     tri_layout, bend_layout: how element arrays are laid out (:mod:`clothjax.layout`).
     tri_duv_inv, tri_area: the mesh's per-triangle constants in ``tri_layout``.
+    coarse: the vertex aggregates of MPCG's two-level preconditioner (:mod:`clothjax.coarse`),
+        or ``None`` (block Jacobi only).
     """
 
     mesh: Mesh
@@ -50,6 +53,7 @@ class ClothModel(eqx.Module):
     colliders: tuple[Collider, ...]
     gravity: Float[Array, "3"]
     contact_thickness: Float[Array, ""]
+    coarse: CoarseSpace | None
     area_scaling: str = eqx.field(static=True)
 
     @property
@@ -84,7 +88,7 @@ def _unit_rows(name, d, count):
 def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
                line_constraints=None, colliders: Sequence[Collider] = (),
                gravity=(0.0, 0.0, -9.81), contact_thickness: float = 2e-3,
-               area_scaling: str = "sqrt") -> ClothModel:
+               area_scaling: str = "sqrt", coarse_aggregates: int | None = None) -> ClothModel:
     """Build a :class:`ClothModel`.
 
     Args:
@@ -98,6 +102,13 @@ def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
         gravity: ``(3,)`` m/s².
         contact_thickness: collision skin, m.
         area_scaling: ``"sqrt"`` (thesis §3.1, default) or ``"baraff_witkin"``.
+        coarse_aggregates: about how many vertex aggregates (squares of the rest (u,v)) the
+            two-level preconditioner's coarse space has (:mod:`clothjax.coarse`; used when
+            ``SolverConfig.preconditioner == "two_level"``). More aggregates take fewer CG
+            iterations but cost a larger coarse factorisation, O(N³) per step. ``0``: no
+            coarse space (block Jacobi only). Default (``None``): about one per 49 vertices,
+            at most 81, and none below 2,000 vertices, where block Jacobi is faster
+            (:func:`clothjax.coarse.default_aggregates`).
 
     Self-collision is not handled.
     """
@@ -126,6 +137,11 @@ def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
             raise ValueError(f"colliders must be clothjax.colliders.Collider objects, got {type(c)}")
     faces, quads = np.asarray(mesh.faces), np.asarray(mesh.bend_quads)
     structure = build_structure(faces, quads, n)
+    n_agg = default_aggregates(n) if coarse_aggregates is None else coarse_aggregates
+    if int(n_agg) != n_agg or n_agg < 0:
+        raise ValueError(f"coarse_aggregates must be a non-negative integer or None, got {coarse_aggregates!r}")
+    coarse = (build_coarse_space(np.asarray(mesh.uv), np.asarray(structure.cols), structure.offsets, int(n_agg))
+              if n_agg else None)
     banded = structure.offsets is not None
     x_flat = np.concatenate([np.asarray(mesh.uv), np.zeros((n, 1))], axis=1)
     tri_layout = build_layout(faces, n, x_flat, banded=banded)
@@ -140,6 +156,7 @@ def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
                       filter_S=jnp.asarray(S),
                       colliders=tuple(colliders), gravity=jnp.asarray(gravity),
                       contact_thickness=jnp.asarray(float(contact_thickness)),
+                      coarse=coarse,
                       area_scaling=area_scaling)
 
 

@@ -14,7 +14,11 @@ with the stopping test relative to the *filtered* right-hand side
 operator Â = SAS + (I − S), which equals SAS on range(S) and the identity on its
 complement, so (I − S)y = 0 holds automatically. The preconditioner is
 block-diagonal, P⁻¹_i = (S_i A_ii S_i + I − S_i)⁻¹ (Ascher & Boxerman's improvement
-over B&W's diagonal of A). The iteration starts from a guess (the previous step's
+over B&W's diagonal of A), plus, when a coarse space is given (``SolverConfig``'s default),
+a coarse correction on vertex aggregates (:mod:`clothjax.coarse`), which cuts the iterations
+3–5× on stiff cloth while keeping P⁻¹ SPD on range(S). The filtered operator and the
+preconditioner are built once per step and shared by the forward solve and its derivative
+solves. The iteration starts from a guess (the previous step's
 Δv, filtered); the stopping test stays relative to δ₀, as in B&W.
 
 Differentiation is implicit: a ``jax.custom_jvp`` gives the tangent
@@ -48,6 +52,7 @@ from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
 from . import vec3
+from .coarse import CoarseSpace, coarse_correction, coarse_factor
 from .sparse import diagonal_blocks, matvec_cols, shifted
 
 
@@ -135,20 +140,23 @@ def filtered_blocks(cols, offsets, diag_k, blocks, S):
     return out.at[diag_k, :, :, jnp.arange(n)].add(jnp.moveaxis(eye - S, -1, 0))
 
 
-def _operators(pattern, blocks, S9, P9):
+def _operators(pattern, blocks, B, S9, pre):
     cols, offsets, diag_k = pattern
     A = lambda y: matvec_cols(cols, offsets, blocks, y)
     filt = lambda y: apply_blocks(S9, y)
-    B = filtered_blocks(cols, offsets, diag_k, blocks, S9)
     op = lambda y: matvec_cols(cols, offsets, B, y)
-    precond = lambda r: apply_blocks(P9, r)
+    P9, coarse, factor, ok = pre
+    if coarse is None:
+        precond = lambda r: apply_blocks(P9, r)
+    else:
+        precond = lambda r: apply_blocks(P9, r) + coarse_correction(coarse, factor, ok, S9, r)
     return A, filt, op, precond
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
-def _solve(offsets, options, product_fn, cols, diag_k, blocks, b, z, S9, P9, guess, product_args):
+def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args):
     tol, max_iter, method, _ = options
-    A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
+    A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
     rhs = _filter_rhs(S9, b - A(z))
     if method == "dense":
         y, info = _dense_solve(op, rhs)
@@ -159,13 +167,13 @@ def _solve(offsets, options, product_fn, cols, diag_k, blocks, b, z, S9, P9, gue
 
 @_solve.defjvp
 def _solve_jvp(offsets, options, product_fn, primals, tangents):
-    cols, diag_k, blocks, b, z, S9, P9, guess, product_args = primals
-    _, _, d_blocks, db, dz, _, _, _, d_product_args = tangents
+    cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args = primals
+    _, _, d_blocks, _, db, dz, _, _, _, d_product_args = tangents
     dv, info = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
     _, max_iter, method, derivative_tol = options
-    A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, S9, P9)
+    A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
     if product_fn is None:
         dA_dv = matvec_cols(cols, offsets, d_blocks, dv)
     else:
@@ -188,7 +196,7 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
 
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                    derivative_tol: float | None = None, max_iter: int = 1500,
-                   method: str = "mpcg", product=None):
+                   method: str = "mpcg", product=None, coarse: CoarseSpace | None = None):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
@@ -204,6 +212,9 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
             matrix as ``blocks`` written matrix-free in terms of the differentiable ``args``.
             When given, derivatives of A come from ``fn``'s tangent (``blocks`` is treated as
             a constant), which spares forward and reverse mode the element-block assembly.
+        coarse: a :class:`~clothjax.coarse.CoarseSpace` adds its coarse correction to the
+            block-Jacobi preconditioner (the two-level preconditioner of
+            :mod:`clothjax.coarse`); ``None``: block Jacobi only.
 
     Returns:
         ``(Δv (n, 3), CGInfo)``.
@@ -223,8 +234,14 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     d_tol = float(tol if derivative_tol is None else derivative_tol)
     if not (0 < d_tol < 1):
         raise ValueError(f"filtered_solve: derivative_tol must be in (0, 1), got {derivative_tol!r}")
+    # The filtered operator and the preconditioner are constants of the solve: its derivative
+    # comes from dA·Δv, never from them.
+    B = lax.stop_gradient(filtered_blocks(structure.cols, structure.offsets, structure.diag_k, blocks, S9))
+    if coarse is None or method == "dense":
+        pre = (lax.stop_gradient(P9), None, None, None)
+    else:
+        factor, ok = coarse_factor(coarse, B, S9)
+        pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok)
     dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol), product_fn, structure.cols,
-                      structure.diag_k, blocks, b.T, z.T,
-                      S9, lax.stop_gradient(P9), guess.T, product_args)
+                      structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T, product_args)
     return dv.T.reshape(n, 3), info
-

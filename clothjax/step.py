@@ -22,6 +22,9 @@ from .sparse import assemble, matvec_cols
 from .stretch_shear import stretch_magnitudes
 
 
+PRECONDITIONERS = ("two_level", "block_jacobi")
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
     """Static solver options (hashable).
@@ -46,9 +49,20 @@ class SolverConfig:
         of the derivative solves only: the derivative is that of the exact implicit step along
         the trajectory the forward solves computed, and with a loose ``cg_tol`` that trajectory,
         and so the gradient of weakly identified parameters such as the bend constants, can
-        differ a lot from a converged one. A derivative solve that does not reach its
+        differ a lot from a converged one. On hanging66's 100-step loss at ``cg_tol=1e-2``,
+        ∂L/∂k_bend came out −0.099 (two-level) and +0.140 (block Jacobi) against +0.143
+        converged, ∂L/∂d_bend −11.6 and +44.2 against +13.9; at ``cg_tol=1e-4`` with the
+        two-level preconditioner every component was within 0.4 % (block Jacobi: 48 %), for
+        1.2× the forward cost of ``1e-2`` (benchmarks/RESULTS.md). Fit bend constants with a
+        tight ``cg_tol``. A derivative solve that does not reach its
         tolerance within ``cg_max_iter`` iterations makes the derivative NaN rather than
         silently wrong.
+    preconditioner: ``"two_level"`` (default: block Jacobi plus a coarse correction on vertex
+        aggregates, :mod:`clothjax.coarse`, where the model has a coarse space; by default
+        meshes of fewer than 2,000 vertices have none, see ``make_model``) or ``"block_jacobi"`` (B&W's, with Ascher &
+        Boxerman's filtered blocks). On hanging66 the two-level preconditioner cut the CG
+        iterations of a step-100 solve from 39 to 12 at ε = 0.01 and from 692 to 144 at
+        the derivative solves' 1e-6 (benchmarks/RESULTS.md).
     jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
         semi-definite part only, so the implicit system is SPD for any state and step:
         robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
@@ -62,6 +76,7 @@ class SolverConfig:
     jacobian: str = "exact"
     guess_extrapolation: float = 0.5
     derivative_cg_tol: float = 1e-6
+    preconditioner: str = "two_level"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -78,6 +93,9 @@ class SolverConfig:
         if not (0.0 <= self.guess_extrapolation <= 1.0):
             raise ValueError("SolverConfig.guess_extrapolation must be in [0, 1], "
                              f"got {self.guess_extrapolation!r}")
+        if self.preconditioner not in PRECONDITIONERS:
+            raise ValueError(f"SolverConfig.preconditioner must be one of {PRECONDITIONERS}, "
+                             f"got {self.preconditioner!r}")
         if self.jacobian not in JACOBIANS:
             raise ValueError(f"SolverConfig.jacobian must be one of {JACOBIANS}, got {self.jacobian!r}")
 
@@ -196,7 +214,8 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
     dv, info = filtered_solve(st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
                               derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol),
-                              max_iter=cfg.cg_max_iter, method=cfg.method, product=product)
+                              max_iter=cfg.cg_max_iter, method=cfg.method, product=product,
+                              coarse=model.coarse if cfg.preconditioner == "two_level" else None)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:

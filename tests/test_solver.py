@@ -13,16 +13,17 @@ from clothjax.mpcg import filtered_solve
 from .helpers import perturbed_grid
 
 
-def _system(permute=False):
-    mesh, x = perturbed_grid(3, 3, permute=permute)
-    model = cj.make_model(mesh)
+def _system(permute=False, nx=3, coarse_aggregates=4, jacobian="exact"):
+    mesh, x = perturbed_grid(nx, nx, permute=permute)
+    model = cj.make_model(mesh, coarse_aggregates=coarse_aggregates)
     p = cj.ClothParams()
     terms = forces.element_terms(model, p, jnp.asarray(x), jnp.zeros_like(x))
     h = 5e-3
     m = cj.vertex_masses(mesh, p)
     blocks = sparse.assemble(model.structure, jnp.eye(3)[:, :, None] * m,
-                             forces.triangle_blocks(terms.tri, p, h * h, h),
-                             forces.bend_blocks(terms.bend, p, h * h, h), model.tri_layout, model.bend_layout)
+                             forces.triangle_blocks(terms.tri, p, h * h, h, jacobian=jacobian),
+                             forces.bend_blocks(terms.bend, p, h * h, h, jacobian=jacobian),
+                             model.tri_layout, model.bend_layout)
     b = h * np.asarray(terms.f)
     return model, blocks, b
 
@@ -41,15 +42,16 @@ def _constraints(n, rng):
     return S, z
 
 
+@pytest.mark.parametrize("two_level", [False, True])
 @pytest.mark.parametrize("permute", [False, True])
-def test_mpcg_matches_dense_constrained_solve(permute):
+def test_mpcg_matches_dense_constrained_solve(permute, two_level):
     model, blocks, b = _system(permute)
     n = model.n_vertices
     S, z = _constraints(n, np.random.default_rng(0))
     A = sparse.to_dense(model.structure, blocks)
     np.testing.assert_allclose(A, A.T, atol=1e-12 * np.abs(A).max())
     dv, info = filtered_solve(model.structure, blocks, jnp.asarray(b), jnp.asarray(S), jnp.asarray(z),
-                              tol=1e-12, max_iter=500)
+                              tol=1e-12, max_iter=500, coarse=model.coarse if two_level else None)
     dv = np.asarray(dv)
     assert bool(info.converged) and int(info.iterations) > 0
     # Reference: y = Δv − z in range(S) solving S A S y = S(b − A z).

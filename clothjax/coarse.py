@@ -1,0 +1,215 @@
+"""MPCG's coarse correction: a two-level preconditioner on vertex aggregates.
+
+Block Jacobi (B&W's preconditioner, with Ascher & Boxerman's filtered blocks) leaves the
+smooth, stiff membrane modes of A = M − αhD − βh²K to CG, and the number of iterations
+grows with √κ. On hanging66 at step 100 a cold solve to ε = 1e-6 (the tolerance of the
+derivative solves) took 692 iterations. The standard remedy is a coarse space that
+captures those modes (Nicolaides 1987; the two-level additive Schwarz method,
+Toselli & Widlund 2005 ch. 2–3). Here it is the unsmoothed-aggregation coarse space of
+algebraic multigrid: the vertices are grouped into aggregates by their rest (u,v), and the
+coarse basis is the piecewise-constant velocity of each aggregate, one 3-vector each.
+
+With Z ``(3n, 3N)`` that basis and S the constraint filter, the coarse basis SZ stays in
+the filtered subspace, and the preconditioner for Â = SAS + (I − S) is
+
+    P⁻¹ = D⁻¹ + (SZ) E⁻¹ (SZ)ᵀ,    E = (SZ)ᵀ Â (SZ) = Zᵀ (S A S) Z,
+
+with D the block diagonal (:mod:`clothjax.mpcg`). Both terms are symmetric, positive
+semi-definite and map range(S) into itself, so P⁻¹ is SPD there, PCG stays in range(S),
+and the constraints hold exactly, as with block Jacobi alone.
+
+E is 3N × 3N (by default N ≈ n_vert/49, at most 81, and no coarse space on meshes of
+fewer than 2,000 vertices: :func:`default_aggregates`), assembled each solve by summing the filtered
+3×3 blocks S_i A_ij S_j into aggregate pairs, and Cholesky-factored once per step: the
+forward solve and its tangent or cotangent solves share the factor. A direction that is
+constrained at every vertex of an aggregate (a pinned aggregate) has a zero coarse basis
+vector, so E is singular there: it is regularised on exactly those directions,
+E + s·(cnt·I − G_I)/cnt with G_I = Σ_{i∈I} S_i. That term is zero on aggregates without
+constraints, and on a fully constrained direction it only replaces E⁻¹ by a pseudo-inverse.
+On aggregates with some constrained vertices it makes E a little larger, which weakens
+the correction there but keeps P⁻¹ SPD. Where E is not positive definite (the exact
+Jacobian can make A indefinite) the Cholesky factor is not finite and the correction is
+switched off for that solve, so the solve falls back to block Jacobi.
+
+Measured on the hanging66 step-100 system (``benchmarks/RESULTS.md``): block Jacobi 39
+iterations warm at ε = 0.01 and 692 cold at 1e-6; with 81 aggregates 12 and 144.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.linalg import cho_factor, cho_solve
+from jaxtyping import Array, Float, Int
+
+DEFAULT_AGGREGATES = 81
+"""At most this many aggregates by default (a 243 × 243 coarse system)."""
+VERTICES_PER_AGGREGATE = 49
+MIN_VERTICES = 2000
+"""Below this many vertices the default is no coarse space (block Jacobi alone)."""
+
+
+def default_aggregates(n_vertices: int) -> int:
+    """Aggregates of about 7 × 7 vertices, at most :data:`DEFAULT_AGGREGATES`; none (0) on
+    meshes of fewer than :data:`MIN_VERTICES` vertices.
+
+    The coarse factorisation costs O(N³) per step and the correction a restriction and two
+    triangular solves per CG iteration. On hanging66 (4,489 vertices) 81 aggregates cut the
+    step's CG iterations 38 → 10 and the step's time by ~15 %; on a 16² cloth, which block
+    Jacobi solves in ~8 iterations, 4 aggregates made 32 vmapped rollouts 1.4× slower
+    (benchmarks/RESULTS.md)."""
+    if n_vertices < MIN_VERTICES:
+        return 0
+    return int(max(1, min(DEFAULT_AGGREGATES, round(n_vertices / VERTICES_PER_AGGREGATE))))
+
+
+class CoarseSpace(eqx.Module):
+    """Vertex aggregates and the maps that assemble the coarse matrix E.
+
+    aggregate: ``(n_vert,)`` aggregate of each vertex.
+    count: ``(n_agg,)`` vertices per aggregate.
+    pair: ``(K, n_vert)`` flat aggregate pair ``I·n_agg + J`` of each stored block (row i in
+        aggregate I, slot k whose column is in aggregate J).
+    n_agg: number of aggregates (static).
+    symmetric: the block pattern stores only offsets ≥ 0, slot 0 the diagonal (static;
+        :mod:`clothjax.sparse`).
+    tiles: for a mesh whose vertices are a raster of ``rows × cols`` (row-major, as
+        :func:`~clothjax.mesh.grid_mesh` numbers them), ``(rows, cols, tile_rows, tile_cols)``:
+        the aggregates are tiles of that raster, and sums over them are reshapes, not
+        scatters; else ``None`` (static).
+    """
+
+    aggregate: Int[Array, " n_vert"]
+    count: Float[Array, " n_agg"]
+    pair: Int[Array, "K n_vert"]
+    n_agg: int = eqx.field(static=True)
+    symmetric: bool = eqx.field(static=True)
+    tiles: tuple[int, int, int, int] | None = eqx.field(static=True)
+
+
+def _raster(uv: np.ndarray):
+    """``(rows, cols)`` when vertex k sits at raster position (k // cols, k % cols) of a
+    regular (u,v) lattice, else ``None``."""
+    n = uv.shape[0]
+    changed = np.nonzero(np.abs(uv[:, 1] - uv[0, 1]) > 0)[0]
+    cols = int(changed[0]) if changed.size else n
+    if cols < 2 or n % cols or n // cols < 2:
+        return None
+    g = uv.reshape(n // cols, cols, 2)
+    tol = 1e-9 * max(1.0, float(np.abs(uv).max()))
+    du, dv = np.diff(g[..., 0], axis=1), np.diff(g[..., 1], axis=0)
+    ok = (np.all(np.abs(g[..., 0] - g[:1, :, 0]) <= tol) and np.all(np.abs(g[..., 1] - g[:, :1, 1]) <= tol)
+          and np.all(du > 0) and np.all(dv > 0))
+    return (n // cols, cols) if ok else None
+
+
+def aggregate_by_uv(uv: np.ndarray, n_aggregates: int):
+    """Group vertices into about ``n_aggregates`` compact aggregates of their rest (u,v).
+
+    A raster of vertices (a grid mesh) is cut into tiles; otherwise the (u,v) bounding box
+    is cut into squares and empty squares are dropped. Returns ``(aggregate (n_vert,),
+    tiles)`` with ``tiles`` as in :class:`CoarseSpace`.
+    """
+    uv = np.asarray(uv, dtype=float)
+    raster = _raster(uv)
+    if raster is not None:
+        rows, cols = raster
+        ext = uv.max(axis=0) - uv.min(axis=0)
+        side = np.sqrt(ext[0] * ext[1] / n_aggregates)
+        tr, tc = (max(1, min(m, int(round(e / side)))) for m, e in ((rows, ext[1]), (cols, ext[0])))
+        hr, hc = -(-rows // tr), -(-cols // tc)
+        tr, tc = -(-rows // hr), -(-cols // hc)
+        k = np.arange(uv.shape[0])
+        return (k // cols // hr) * tc + (k % cols) // hc, (rows, cols, hr, hc)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    ext = np.maximum(hi - lo, 1e-12 * max(1.0, float(np.abs(uv).max())))
+    side = np.sqrt(ext[0] * ext[1] / n_aggregates) if np.all(hi > lo) else ext.max() / n_aggregates
+    nb = np.maximum(1, np.round(ext / side)).astype(np.int64)
+    cell = np.minimum(((uv - lo) / ext * nb).astype(np.int64), nb - 1)
+    _, agg = np.unique(cell[:, 0] * nb[1] + cell[:, 1], return_inverse=True)
+    return agg.reshape(-1), None
+
+
+def build_coarse_space(uv: np.ndarray, cols: np.ndarray, offsets, n_aggregates: int) -> CoarseSpace:
+    """The coarse space of a mesh with rest coordinates ``uv`` and block pattern ``cols``
+    (``offsets``: the banded pattern's stored offsets, or ``None``)."""
+    if int(n_aggregates) != n_aggregates or n_aggregates < 1:
+        raise ValueError(f"coarse_aggregates must be a non-negative integer, got {n_aggregates!r}")
+    agg, tiles = aggregate_by_uv(uv, int(n_aggregates))
+    n_agg = int(agg.max()) + 1
+    cols = np.asarray(cols)
+    n = cols.shape[1]
+    pair = agg[None, :] * n_agg + agg[np.clip(cols, 0, n - 1)]
+    return CoarseSpace(aggregate=jnp.asarray(agg, jnp.int32),
+                       count=jnp.asarray(np.bincount(agg, minlength=n_agg).astype(float)),
+                       pair=jnp.asarray(pair, jnp.int32), n_agg=n_agg,
+                       symmetric=offsets is not None, tiles=tiles)
+
+
+def _restrict(space: CoarseSpace, r):
+    """Zᵀ r: ``(c, n)`` -> ``(N, c)`` sums over each aggregate."""
+    if space.tiles is None:
+        return jax.ops.segment_sum(r.T, space.aggregate, num_segments=space.n_agg)
+    rows, cols, hr, hc = space.tiles
+    tr, tc = -(-rows // hr), -(-cols // hc)
+    m = r.shape[0]
+    g = jnp.pad(r.reshape(m, rows, cols), ((0, 0), (0, tr * hr - rows), (0, tc * hc - cols)))
+    return g.reshape(m, tr, hr, tc, hc).sum(axis=(2, 4)).reshape(m, -1).T
+
+
+def _expand(space: CoarseSpace, c):
+    """Z c: ``(N, 3)`` -> ``(3, n)``, each vertex takes its aggregate's value."""
+    if space.tiles is None:
+        return c[space.aggregate].T
+    rows, cols, hr, hc = space.tiles
+    tr, tc = -(-rows // hr), -(-cols // hc)
+    g = jnp.broadcast_to(c.T.reshape(3, tr, 1, tc, 1), (3, tr, hr, tc, hc)).reshape(3, tr * hr, tc * hc)
+    return g[:, :rows, :cols].reshape(3, rows * cols)
+
+
+def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9: Float[Array, "3 3 n_vert"]):
+    """Cholesky factor of the regularised E ``(3N, 3N)`` and whether it is finite.
+
+    ``filtered``: the blocks of Â = SAS + (I − S) (:func:`clothjax.mpcg.filtered_blocks`) in
+    the pattern ``space`` was built for; ``S9``: the filters as ``(3, 3, n)``.
+    """
+    N = space.n_agg
+    K, n = filtered.shape[0], filtered.shape[-1]
+    eye = jnp.eye(3, dtype=filtered.dtype)
+
+    def pair_sum(slots):
+        vals = jnp.moveaxis(filtered[slots], -1, 1).reshape(-1, 9)
+        idx = space.pair[slots].reshape(-1)
+        E = jax.ops.segment_sum(vals, idx, num_segments=N * N)
+        return E.reshape(N, N, 3, 3).transpose(0, 2, 1, 3).reshape(3 * N, 3 * N)
+
+    if space.symmetric:
+        # Slot 0 holds the diagonal blocks; A[j, i] = A[i, j]ᵀ of the other slots is not
+        # stored, so E = E₀ + U + Uᵀ with U the sum of the stored off-diagonal slots.
+        U = pair_sum(slice(1, K))
+        E = pair_sum(slice(0, 1)) + U + U.T
+    else:
+        E = pair_sum(slice(0, K))
+        E = 0.5 * (E + E.T)
+    # Â's diagonal blocks carry I − S, which S A S does not: Zᵀ(I − S)Z = cnt·I − G per
+    # aggregate, G = Σ_{i∈I} S_i. The regulariser s (cnt·I − G)/cnt (module docstring) is
+    # the same matrix rescaled, so the two combine into one block-diagonal term.
+    G = _restrict(space, S9.reshape(9, n)).reshape(N, 3, 3)
+    cnt = space.count.astype(E.dtype)[:, None, None]
+    C = cnt * eye - G
+    d = jnp.diagonal(E).reshape(N, 3) - jnp.diagonal(C, axis1=1, axis2=2)
+    s = jnp.sum(jnp.where(d > 0, d, 0.0)) / jnp.maximum(jnp.sum(d > 0), 1)
+    R = (s / cnt - 1.0) * C
+    E = E.reshape(N, 3, N, 3).at[jnp.arange(N), :, jnp.arange(N), :].add(R).reshape(3 * N, 3 * N)
+    L = cho_factor(E, lower=True)[0]
+    # A failed factorisation comes back as NaN (LAPACK's potrf reports it; JAX fills with NaN).
+    return L, jnp.all(jnp.isfinite(jnp.diagonal(L)))
+
+
+def coarse_correction(space: CoarseSpace, factor, ok, S9, r: Float[Array, "3 n_vert"]) -> Float[Array, "3 n_vert"]:
+    """(SZ) E⁻¹ (SZ)ᵀ r for a residual r in range(S) (so that (SZ)ᵀ r = Zᵀ r)."""
+    c = cho_solve((factor, True), _restrict(space, r).reshape(-1)).reshape(space.n_agg, 3)
+    u = _expand(space, jnp.where(ok, c, 0.0))
+    return S9[:, 0] * u[0] + S9[:, 1] * u[1] + S9[:, 2] * u[2]
