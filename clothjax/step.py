@@ -53,7 +53,7 @@ class SolverConfig:
         ∂L/∂k_bend came out −0.099 (two-level) and +0.140 (block Jacobi) against +0.143
         converged, ∂L/∂d_bend −11.6 and +44.2 against +13.9; at ``cg_tol=1e-4`` with the
         two-level preconditioner every component was within 0.4 % (block Jacobi: 48 %), for
-        1.2× the forward cost of ``1e-2`` (benchmarks/RESULTS.md). Fit bend constants with a
+        1.6× the forward cost of ``1e-2`` (benchmarks/RESULTS.md). Fit bend constants with a
         tight ``cg_tol``. A derivative solve that does not reach its
         tolerance within ``cg_max_iter`` iterations makes the derivative NaN rather than
         silently wrong.
