@@ -6,8 +6,8 @@
 Runs hanging66 (see :mod:`benchmarks.hanging66`) for 100 steps, then times the jitted step
 alone at that state with MPCG capped at 1 and ``--cap`` iterations and uncapped, ``--calls``
 times each. The slope between the capped runs is the cost of one CG iteration; the
-1-iteration run is (nearly) everything outside the loop. Prints the median and minimum per cap, then the
-per-iteration and outside-loop estimates from the minima.
+1-iteration run is (nearly) everything outside the loop. Prints the median and minimum per
+cap, then the per-iteration and outside-loop estimates from the minima.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Block Jacobi (B&W's preconditioner, with Ascher & Boxerman's filtered blocks) leaves the
 smooth, stiff membrane modes of A = M − αhD − βh²K to CG, and the number of iterations
 grows with √κ. On hanging66 at step 100 a cold solve to ε = 1e-6 (the tolerance of the
-derivative solves) took 692 iterations. The standard remedy is a coarse space that
+derivative solves) took 691 iterations. The standard remedy is a coarse space that
 captures those modes (Nicolaides 1987; the two-level additive Schwarz method,
 Toselli & Widlund 2005 ch. 2–3). Here it is the unsmoothed-aggregation coarse space of
 algebraic multigrid: the vertices are grouped into aggregates by their rest (u,v), and the
@@ -19,8 +19,9 @@ semi-definite and map range(S) into itself, so P⁻¹ is SPD there, PCG stays in
 and the constraints hold exactly, as with block Jacobi alone.
 
 E is 3N × 3N (by default N ≈ n_vert/49, at most 81, and no coarse space on meshes of
-fewer than 2,000 vertices: :func:`default_aggregates`), assembled each solve by summing the filtered
-3×3 blocks S_i A_ij S_j into aggregate pairs, and Cholesky-factored once per step: the
+fewer than 2,000 vertices: :func:`default_aggregates`). It is assembled each solve by
+summing the filtered 3×3 blocks S_i A_ij S_j into aggregate pairs, and Cholesky-factored
+once per step: the
 forward solve and its tangent or cotangent solves share the factor. A direction that is
 constrained at every vertex of an aggregate (a pinned aggregate) has a zero coarse basis
 vector, so E is singular there: it is regularised on exactly those directions,
@@ -32,7 +33,7 @@ Jacobian can make A indefinite) the Cholesky factor is not finite and the correc
 switched off for that solve, so the solve falls back to block Jacobi.
 
 Measured on the hanging66 step-100 system (``benchmarks/RESULTS.md``): block Jacobi 39
-iterations warm at ε = 0.01 and 692 cold at 1e-6; with 81 aggregates 12 and 144.
+iterations warm at ε = 0.01 and 691 cold at 1e-6; with 81 aggregates 12 and 144.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ def build_coarse_space(uv: np.ndarray, cols: np.ndarray, offsets, n_aggregates: 
     """The coarse space of a mesh with rest coordinates ``uv`` and block pattern ``cols``
     (``offsets``: the banded pattern's stored offsets, or ``None``)."""
     if int(n_aggregates) != n_aggregates or n_aggregates < 1:
-        raise ValueError(f"coarse_aggregates must be a non-negative integer, got {n_aggregates!r}")
+        raise ValueError(f"coarse_aggregates must be a positive integer, got {n_aggregates!r}")
     agg, tiles = aggregate_by_uv(uv, int(n_aggregates))
     n_agg = int(agg.max()) + 1
     cols = np.asarray(cols)

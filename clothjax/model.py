@@ -139,9 +139,10 @@ def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
     structure = build_structure(faces, quads, n)
     n_agg = default_aggregates(n) if coarse_aggregates is None else coarse_aggregates
     if int(n_agg) != n_agg or n_agg < 0:
-        raise ValueError(f"coarse_aggregates must be a non-negative integer or None, got {coarse_aggregates!r}")
-    coarse = (build_coarse_space(np.asarray(mesh.uv), np.asarray(structure.cols), structure.offsets, int(n_agg))
-              if n_agg else None)
+        raise ValueError("make_model: coarse_aggregates must be a non-negative integer or None, "
+                         f"got {coarse_aggregates!r}")
+    coarse = (build_coarse_space(np.asarray(mesh.uv), np.asarray(structure.cols), structure.offsets,
+                                 int(n_agg)) if n_agg else None)
     banded = structure.offsets is not None
     x_flat = np.concatenate([np.asarray(mesh.uv), np.zeros((n, 1))], axis=1)
     tri_layout = build_layout(faces, n, x_flat, banded=banded)

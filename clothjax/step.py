@@ -59,10 +59,10 @@ class SolverConfig:
         silently wrong.
     preconditioner: ``"two_level"`` (default: block Jacobi plus a coarse correction on vertex
         aggregates, :mod:`clothjax.coarse`, where the model has a coarse space; by default
-        meshes of fewer than 2,000 vertices have none, see ``make_model``) or ``"block_jacobi"`` (B&W's, with Ascher &
-        Boxerman's filtered blocks). On hanging66 the two-level preconditioner cut the CG
-        iterations of a step-100 solve from 39 to 12 at ε = 0.01 and from 692 to 144 at
-        the derivative solves' 1e-6 (benchmarks/RESULTS.md).
+        meshes of fewer than 2,000 vertices have none, see ``make_model``) or
+        ``"block_jacobi"`` (B&W's, with Ascher & Boxerman's filtered blocks). On hanging66
+        the two-level preconditioner cut the CG iterations of a step-100 solve from 39 to 12
+        at ε = 0.01 and from 691 to 144 at the derivative solves' 1e-6 (benchmarks/RESULTS.md).
     jacobian: ``"exact"`` (default, B&W's full ∂f/∂x) or ``"projected"`` (positive
         semi-definite part only, so the implicit system is SPD for any state and step:
         robust for stiff or compressed cloth, and cheaper; see :mod:`clothjax.forces`).
