@@ -48,6 +48,11 @@ def _scene(n=66, coarse_aggregates=None):
     return cj, mesh, model
 
 
+def _n_aggregates(model):
+    """The coarse space's aggregate count (0: block Jacobi only)."""
+    return model.coarse.n_agg if model.coarse is not None else 0
+
+
 def _timed(f, repeats):
     times = []
     for _ in range(repeats):
@@ -77,7 +82,7 @@ def part_forward(steps, repeats, solver, coarse_aggregates):
             "cg_iterations_per_step_mean": float(it.mean()), "cg_iterations_per_step_max": int(it.max()),
             "all_converged": bool(np.all(np.asarray(out.stats.cg_converged))),
             "stable": bool(int(out.result) == 0), "steps": steps,
-            "coarse_aggregates": model.coarse.n_agg if model.coarse else 0}
+            "coarse_aggregates": _n_aggregates(model)}
 
 
 def _loss_fn(cj, model, steps, solver, checkpoint_every):
@@ -119,7 +124,7 @@ def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every)
             "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
             "all_finite": bool(np.all(np.isfinite(list(gradient.values())))), "steps": steps,
             "derivative_cg_tol": solver["derivative_cg_tol"], "checkpoint_every": checkpoint_every,
-            "coarse_aggregates": model.coarse.n_agg if model.coarse else 0,
+            "coarse_aggregates": _n_aggregates(model),
             "gradient": gradient}
 
 
@@ -141,7 +146,7 @@ def part_vmap(repeats, solver, coarse_aggregates, batch=32, n=16, steps=100):
     _, tl = _timed(lambda: [single(k) for k in ks], repeats)
     return {"vmap_s_median": float(np.median(tb)), "loop_s_median": float(np.median(tl)),
             "speedup": float(np.median(tl) / np.median(tb)), "batch": batch, "mesh": f"{n}x{n}",
-            "steps": steps, "coarse_aggregates": model.coarse.n_agg if model.coarse else 0}
+            "steps": steps, "coarse_aggregates": _n_aggregates(model)}
 
 
 def _run_part(name, args):

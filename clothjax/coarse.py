@@ -21,8 +21,7 @@ and the constraints hold exactly, as with block Jacobi alone.
 E is 3N × 3N (by default N ≈ n_vert/49, at most 81, and no coarse space on meshes of
 fewer than 2,000 vertices: :func:`default_aggregates`). It is assembled each solve by
 summing the filtered 3×3 blocks S_i A_ij S_j into aggregate pairs, and Cholesky-factored
-once per step: the
-forward solve and its tangent or cotangent solves share the factor. A direction that is
+once per step: the forward solve and its tangent or cotangent solves share the factor. A direction that is
 constrained at every vertex of an aggregate (a pinned aggregate) has a zero coarse basis
 vector, so E is singular there: it is regularised on exactly those directions,
 E + s·(cnt·I − G_I)/cnt with G_I = Σ_{i∈I} S_i. That term is zero on aggregates without
@@ -44,6 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Float, Int
+
+from . import vec3
 
 DEFAULT_AGGREGATES = 81
 """At most this many aggregates by default (a 243 × 243 coarse system)."""
@@ -90,6 +91,12 @@ class CoarseSpace(eqx.Module):
     tiles: tuple[int, int, int, int] | None = eqx.field(static=True)
 
 
+def _tile_grid(rows: int, cols: int, hr: int, hc: int) -> tuple[int, int]:
+    """``(⌈rows/hr⌉, ⌈cols/hc⌉)``: how many tiles of ``hr × hc`` vertices cover a ``rows × cols``
+    raster, or equally how large tiles must be to cut it into ``hr × hc`` of them."""
+    return -(-rows // hr), -(-cols // hc)
+
+
 def _raster(uv: np.ndarray):
     """``(rows, cols)`` when vertex k sits at raster position (k // cols, k % cols) of a
     regular (u,v) lattice, else ``None``."""
@@ -120,8 +127,8 @@ def aggregate_by_uv(uv: np.ndarray, n_aggregates: int):
         ext = uv.max(axis=0) - uv.min(axis=0)
         side = np.sqrt(ext[0] * ext[1] / n_aggregates)
         tr, tc = (max(1, min(m, int(round(e / side)))) for m, e in ((rows, ext[1]), (cols, ext[0])))
-        hr, hc = -(-rows // tr), -(-cols // tc)
-        tr, tc = -(-rows // hr), -(-cols // hc)
+        hr, hc = _tile_grid(rows, cols, tr, tc)
+        tr, tc = _tile_grid(rows, cols, hr, hc)
         k = np.arange(uv.shape[0])
         return (k // cols // hr) * tc + (k % cols) // hc, (rows, cols, hr, hc)
     lo, hi = uv.min(axis=0), uv.max(axis=0)
@@ -154,7 +161,7 @@ def _restrict(space: CoarseSpace, r):
     if space.tiles is None:
         return jax.ops.segment_sum(r.T, space.aggregate, num_segments=space.n_agg)
     rows, cols, hr, hc = space.tiles
-    tr, tc = -(-rows // hr), -(-cols // hc)
+    tr, tc = _tile_grid(*space.tiles)
     m = r.shape[0]
     g = jnp.pad(r.reshape(m, rows, cols), ((0, 0), (0, tr * hr - rows), (0, tc * hc - cols)))
     return g.reshape(m, tr, hr, tc, hc).sum(axis=(2, 4)).reshape(m, -1).T
@@ -165,7 +172,7 @@ def _expand(space: CoarseSpace, c):
     if space.tiles is None:
         return c[space.aggregate].T
     rows, cols, hr, hc = space.tiles
-    tr, tc = -(-rows // hr), -(-cols // hc)
+    tr, tc = _tile_grid(*space.tiles)
     g = jnp.broadcast_to(c.T.reshape(3, tr, 1, tc, 1), (3, tr, hr, tc, hc)).reshape(3, tr * hr, tc * hc)
     return g[:, :rows, :cols].reshape(3, rows * cols)
 
@@ -212,5 +219,4 @@ def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9
 def coarse_correction(space: CoarseSpace, factor, ok, S9, r: Float[Array, "3 n_vert"]) -> Float[Array, "3 n_vert"]:
     """(SZ) E⁻¹ (SZ)ᵀ r for a residual r in range(S) (so that (SZ)ᵀ r = Zᵀ r)."""
     c = cho_solve((factor, True), _restrict(space, r).reshape(-1)).reshape(space.n_agg, 3)
-    u = _expand(space, jnp.where(ok, c, 0.0))
-    return S9[:, 0] * u[0] + S9[:, 1] * u[1] + S9[:, 2] * u[2]
+    return vec3.matvec(S9, _expand(space, jnp.where(ok, c, 0.0)))

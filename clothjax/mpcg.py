@@ -29,8 +29,8 @@ transpose for reverse mode. These derivative solves have their own tolerance
 and at the forward's ε = 0.01 a 100-step gradient can have the wrong sign (see
 :class:`clothjax.step.SolverConfig`). One that stops short of its tolerance at ``max_iter``
 returns NaN, so a derivative is never silently wrong. The caller may pass A also as a
-matrix-free product in differentiable arguments (``product=``); dA·Δv is then that product's tangent at fixed Δv,
-and the assembled blocks are constants of the solve: in reverse mode only the O(m)
+matrix-free product in differentiable arguments (``product=``); dA·Δv is then that
+product's tangent at fixed Δv, and the assembled blocks are constants of the solve: in reverse mode only the O(m)
 product per element is transposed, not the O(m²) block assembly (measured on a 33²
 rollout: gradient 8.5× → 5.9× the forward time). CG iterations are never unrolled or differentiated.
 Right-hand sides are normalised by their largest entry first, so tiny tangents or
@@ -65,11 +65,6 @@ class CGInfo(NamedTuple):
     iterations: jax.Array
     residual: jax.Array
     converged: jax.Array
-
-
-def apply_blocks(M, y):
-    """Per-vertex 3×3 product: ``M (3, 3, n)`` times ``y (3, n)``."""
-    return M[:, 0] * y[0] + M[:, 1] * y[1] + M[:, 2] * y[2]
 
 
 def to_rows(M):
@@ -116,7 +111,7 @@ def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int):
 
 def _filter_rhs(S9, y):
     """S y for a right-hand side, as a batched dot: XLA:CPU then computes y once into a
-    buffer. As an element-wise product (``apply_blocks``) it fuses y into the filter and
+    buffer. As an element-wise product (``vec3.matvec``) it fuses y into the filter and
     re-evaluates each of y's components (block products, the caller's right-hand side and
     its transposes) once per output component: on hanging66 that fusion took ~4 ms of a
     ~30 ms step. (``lax.optimization_barrier`` does not stop it: XLA:CPU removes barriers
@@ -143,13 +138,13 @@ def filtered_blocks(cols, offsets, diag_k, blocks, S):
 def _operators(pattern, blocks, B, S9, pre):
     cols, offsets, diag_k = pattern
     A = lambda y: matvec_cols(cols, offsets, blocks, y)
-    filt = lambda y: apply_blocks(S9, y)
+    filt = lambda y: vec3.matvec(S9, y)
     op = lambda y: matvec_cols(cols, offsets, B, y)
     P9, coarse, factor, ok = pre
     if coarse is None:
-        precond = lambda r: apply_blocks(P9, r)
+        precond = lambda r: vec3.matvec(P9, r)
     else:
-        precond = lambda r: apply_blocks(P9, r) + coarse_correction(coarse, factor, ok, S9, r)
+        precond = lambda r: vec3.matvec(P9, r) + coarse_correction(coarse, factor, ok, S9, r)
     return A, filt, op, precond
 
 
