@@ -46,6 +46,8 @@ from jaxtyping import Array, Float, Int
 
 from . import vec3
 
+ADD_BLOCK, ADD_TRANSPOSE, ADD_BOTH, ADD_NOTHING = 0, 1, 2, 3
+"""What a stored block adds to E's lower triangle (:attr:`CoarseSpace.mode`)."""
 DEFAULT_AGGREGATES = 81
 """At most this many aggregates by default (a 243 × 243 coarse system)."""
 VERTICES_PER_AGGREGATE = 49
@@ -72,8 +74,13 @@ class CoarseSpace(eqx.Module):
 
     aggregate: ``(n_vert,)`` aggregate of each vertex.
     count: ``(n_agg,)`` vertices per aggregate.
-    pair: ``(K, n_vert)`` flat aggregate pair ``I·n_agg + J`` of each stored block (row i in
-        aggregate I, slot k whose column is in aggregate J).
+    pair: ``(K, n_vert)`` the block of E's lower triangle that each stored block adds to: the
+        flat aggregate pair ``max(I, J)·n_agg + min(I, J)`` for row i in aggregate I and slot
+        k's column in aggregate J.
+    mode: ``(K, n_vert)`` what it adds there (:data:`ADD_BLOCK` and the others below): the
+        block, its transpose (I < J: the mirror block (j, i) = (i, j)ᵀ), both (I = J, a
+        block stored for (i, j) and (j, i) at once) or nothing (the mirror of a block that
+        general storage keeps twice).
     n_agg: number of aggregates (static).
     symmetric: the block pattern stores only offsets ≥ 0, slot 0 the diagonal (static;
         :mod:`clothjax.sparse`).
@@ -86,6 +93,7 @@ class CoarseSpace(eqx.Module):
     aggregate: Int[Array, " n_vert"]
     count: Float[Array, " n_agg"]
     pair: Int[Array, "K n_vert"]
+    mode: Int[Array, "K n_vert"]
     n_agg: int = eqx.field(static=True)
     symmetric: bool = eqx.field(static=True)
     tiles: tuple[int, int, int, int] | None = eqx.field(static=True)
@@ -149,11 +157,21 @@ def build_coarse_space(uv: np.ndarray, cols: np.ndarray, offsets, n_aggregates: 
     n_agg = int(agg.max()) + 1
     cols = np.asarray(cols)
     n = cols.shape[1]
-    pair = agg[None, :] * n_agg + agg[np.clip(cols, 0, n - 1)]
+    I, J = np.broadcast_to(agg[None, :], cols.shape), agg[np.clip(cols, 0, n - 1)]
+    pair = np.maximum(I, J) * n_agg + np.minimum(I, J)
+    if offsets is not None:
+        # Symmetric storage keeps block (i, j) for i ≤ j only and stands for (j, i) = (i, j)ᵀ
+        # too: both land in the lower triangle, as the block or its transpose; slot 0 holds
+        # the diagonal blocks (i = j), which stand for themselves only.
+        mode = np.where(I > J, ADD_BLOCK, np.where(I < J, ADD_TRANSPOSE, ADD_BOTH))
+        mode[0] = ADD_BLOCK
+    else:
+        # General storage keeps (i, j) and (j, i) alike: the lower triangle takes I ≥ J.
+        mode = np.where(I >= J, ADD_BLOCK, ADD_NOTHING)
     return CoarseSpace(aggregate=jnp.asarray(agg, jnp.int32),
                        count=jnp.asarray(np.bincount(agg, minlength=n_agg).astype(float)),
-                       pair=jnp.asarray(pair, jnp.int32), n_agg=n_agg,
-                       symmetric=offsets is not None, tiles=tiles)
+                       pair=jnp.asarray(pair, jnp.int32), mode=jnp.asarray(mode, jnp.int8),
+                       n_agg=n_agg, symmetric=offsets is not None, tiles=tiles)
 
 
 def _restrict(space: CoarseSpace, r):
@@ -186,31 +204,29 @@ def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9
     N = space.n_agg
     K, n = filtered.shape[0], filtered.shape[-1]
     eye = jnp.eye(3, dtype=filtered.dtype)
-
-    def pair_sum(slots):
-        vals = jnp.moveaxis(filtered[slots], -1, 1).reshape(-1, 9)
-        idx = space.pair[slots].reshape(-1)
-        E = jax.ops.segment_sum(vals, idx, num_segments=N * N)
-        return E.reshape(N, N, 3, 3).transpose(0, 2, 1, 3).reshape(3 * N, 3 * N)
-
-    if space.symmetric:
-        # Slot 0 holds the diagonal blocks; A[j, i] = A[i, j]ᵀ of the other slots is not
-        # stored, so E = E₀ + U + Uᵀ with U the sum of the stored off-diagonal slots.
-        U = pair_sum(slice(1, K))
-        E = pair_sum(slice(0, 1)) + U + U.T
-    else:
-        E = pair_sum(slice(0, K))
-        E = 0.5 * (E + E.T)
+    # Only E's lower triangle is assembled: the Cholesky factorisation reads no other part.
+    B, Bt = filtered, jnp.swapaxes(filtered, 1, 2)
+    mode = space.mode[:, None, None, :]
+    vals = jnp.where(mode == ADD_TRANSPOSE, Bt, jnp.where(mode == ADD_NOTHING, 0.0, B))
+    vals = vals + jnp.where(mode == ADD_BOTH, Bt, 0.0)
     # Â's diagonal blocks carry I − S, which S A S does not: Zᵀ(I − S)Z = cnt·I − G per
     # aggregate, G = Σ_{i∈I} S_i. The regulariser s (cnt·I − G)/cnt (module docstring) is
-    # the same matrix rescaled, so the two combine into one block-diagonal term.
+    # the same matrix rescaled, so the two combine into one block-diagonal term, R. s, the
+    # mean positive diagonal entry of E − (cnt·I − G), needs only E's diagonal: each
+    # aggregate's sum of the diagonal entries of the blocks that land on its diagonal block.
     G = _restrict(space, S9.reshape(9, n)).reshape(N, 3, 3)
-    cnt = space.count.astype(E.dtype)[:, None, None]
+    cnt = space.count.astype(filtered.dtype)[:, None, None]
     C = cnt * eye - G
-    d = jnp.diagonal(E).reshape(N, 3) - jnp.diagonal(C, axis1=1, axis2=2)
+    # Each stored block adds its diagonal entries to E's diagonal 0, 1 or 2 times.
+    on_diag = space.pair == (space.aggregate * (N + 1))[None, :]
+    times = jnp.where(on_diag, jnp.where(space.mode == ADD_BOTH, 2.0, jnp.where(space.mode == ADD_NOTHING, 0.0, 1.0)), 0.0)
+    E_diag = _restrict(space, jnp.stack([sum(times[k] * B[k, a, a] for k in range(K)) for a in range(3)]))
+    d = E_diag - jnp.diagonal(C, axis1=1, axis2=2)
     s = jnp.sum(jnp.where(d > 0, d, 0.0)) / jnp.maximum(jnp.sum(d > 0), 1)
     R = (s / cnt - 1.0) * C
-    E = E.reshape(N, 3, N, 3).at[jnp.arange(N), :, jnp.arange(N), :].add(R).reshape(3 * N, 3 * N)
+    E = jax.ops.segment_sum(jnp.moveaxis(vals, -1, 1).reshape(-1, 9), space.pair.reshape(-1), num_segments=N * N)
+    E = E.at[jnp.arange(N) * (N + 1)].add(R.reshape(N, 9))
+    E = E.reshape(N, N, 3, 3).transpose(0, 2, 1, 3).reshape(3 * N, 3 * N)
     L = cho_factor(E, lower=True)[0]
     # A failed factorisation comes back as NaN (LAPACK's potrf reports it; JAX fills with NaN).
     return L, jnp.all(jnp.isfinite(jnp.diagonal(L)))

@@ -70,6 +70,7 @@ from jaxtyping import Array, Bool, Float
 from . import layout as lay
 from . import vec3
 from .bend import dihedral_angle
+from .materialise import keep, runtime_one
 from .stretch_shear import area_factor, conditions, deformation, uv_weights
 
 # Force terms, in the order of ``ElementTerms.finite`` (used to name an exploding term).
@@ -135,13 +136,15 @@ def _outer(a, b):
     return a[:, None] * b[None, :]
 
 
-def triangle_factors(X, duv_inv, area, params, area_scaling) -> TriangleFactors:
+def triangle_factors(X, duv_inv, area, params, area_scaling, *, one=1.0) -> TriangleFactors:
+    """The factors at positions ``X (3, 3, *batch)``; ``one``: a :func:`~clothjax.materialise.runtime_one`
+    to keep w_u, w_v, C and g in memory for their many consumers (the force and block entries)."""
     cu, cv = uv_weights(duv_inv)
-    w_u, w_v = deformation(X, duv_inv)
+    w_u, w_v = (keep(w, one) for w in deformation(X, duv_inv))
     lu, lv = vec3.norm(w_u), vec3.norm(w_v)
     s = area_factor(area, area_scaling)
-    C = (s * (lu - params.b_u), s * (lv - params.b_v), s * vec3.dot(w_u, w_v))
-    g = s * (cu[:, None] * w_v[None] + cv[:, None] * w_u[None])
+    C = tuple(keep(c, one) for c in (s * (lu - params.b_u), s * (lv - params.b_v), s * vec3.dot(w_u, w_v)))
+    g = keep(jnp.stack([s * (cu[i] * w_v + cv[i] * w_u) for i in range(3)]), one)
     nrm = vec3.cross(X[1] - X[0], X[2] - X[0])
     return TriangleFactors(cu=cu, cv=cv, s=s, C=C, wu_hat=w_u / lu, wv_hat=w_v / lv, wu_len=lu,
                            wv_len=lv, g=g, n_hat=nrm / vec3.norm(nrm), area=area)
@@ -190,8 +193,9 @@ def _triangle_coefficients(tf: TriangleFactors, params, k_weight, d_weight, jaco
 
 
 def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
-    """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v), as nested lists ``[i][j]`` of
-    ``(3, 3, *batch)`` blocks, of stretch, shear, their damping and drag (drag enters with ``d_weight``);
+    """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of stretch, shear, their damping
+    and drag (drag enters with ``d_weight``), as nested lists ``M[i][j][a][b]`` of ``(*batch)``
+    arrays: entry (a, b) of the 3×3 block of local vertices (i, j) (:func:`clothjax.sparse.stack_block` stacks one);
     ``jacobian`` as in the module docstring."""
     _check_jacobian(jacobian)
     c = _triangle_coefficients(tf, params, k_weight, d_weight, jacobian)
@@ -200,10 +204,12 @@ def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian
         w = jnp.unstack(w_hat)
         return [[c_outer * w[a] * w[b] + (c_eye if a == b else 0.0) for b in range(3)] for a in range(3)]
 
-    # Written entry by entry on unstacked components, one (3, 3, *batch) array per vertex
-    # pair (no broadcasting over the small vertex/component axes, no indexing into stacked
-    # arrays): reverse mode then transposes blocks and assembly into stacks and
-    # element-wise products, not into zero-padded full-size cotangents and reductions.
+    # Written entry by entry on unstacked components and never stacked (no broadcasting over
+    # the small vertex/component axes, no indexing into stacked arrays): the assembly
+    # (:func:`clothjax.sparse.assemble`) then computes each entry inside the kernel that
+    # sums it into its slot instead of writing and re-reading ~14 MB of element blocks per
+    # hanging66 step, and reverse mode transposes blocks and assembly into element-wise
+    # products, not into zero-padded full-size cotangents and reductions.
     Mu = stretch_matrix(tf.wu_hat, c.outer_u, c.eye_u)
     Mv = stretch_matrix(tf.wv_hat, c.outer_v, c.eye_v)
     nh = jnp.unstack(tf.n_hat)
@@ -212,8 +218,8 @@ def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian
 
     def block(i, j):
         uu, vv, uv = cu[i] * cu[j], cv[i] * cv[j], c.s * (cu[i] * cv[j] + cv[i] * cu[j])
-        return _stack33([[uu * Mu[a][b] + vv * Mv[a][b] + c.g * g[i][a] * g[j][b] + drag[a][b]
-                          + (uv if a == b else 0.0) for b in range(3)] for a in range(3)])
+        return [[uu * Mu[a][b] + vv * Mv[a][b] + c.g * g[i][a] * g[j][b] + drag[a][b]
+                 + (uv if a == b else 0.0) for b in range(3)] for a in range(3)]
 
     return _symmetric_blocks(block, 3)
 
@@ -223,8 +229,8 @@ def _symmetric_blocks(block, m):
     matrices are symmetric, so block (j, i) is block (i, j)ᵀ (a third fewer blocks for
     triangles, 6 of 16 fewer for bend quads)."""
     upper = {(i, j): block(i, j) for i in range(m) for j in range(i, m)}
-    return [[upper[i, j] if i <= j else jnp.swapaxes(upper[j, i], 0, 1) for j in range(m)]
-            for i in range(m)]
+    transpose = lambda E: [[E[b][a] for b in range(3)] for a in range(3)]
+    return [[upper[i, j] if i <= j else transpose(upper[j, i]) for j in range(m)] for i in range(m)]
 
 
 def _unstack2(a):
@@ -232,13 +238,9 @@ def _unstack2(a):
     return [jnp.unstack(r) for r in jnp.unstack(a)]
 
 
-def _stack33(E):
-    """Nested lists ``E[a][b]`` of ``(*batch)`` arrays -> ``(3, 3, *batch)``."""
-    return jnp.stack([jnp.stack(row) for row in E])
-
-
-def bend_factors(X, *, hessian: bool = True) -> BendFactors:
-    """θ, its gradient and (if ``hessian``) its Hessian in closed form (module docstring)."""
+def bend_factors(X, *, hessian: bool = True, one=1.0) -> BendFactors:
+    """θ, its gradient and (if ``hessian``) its Hessian in closed form (module docstring), at
+    positions ``X (4, 3, *batch)``; ``one`` as in :func:`triangle_factors`."""
     e = X[1] - X[0]
     d0, d1 = X[2] - X[0], X[3] - X[0]
     n0, n1 = vec3.cross(e, d0), vec3.cross(d1, e)
@@ -250,9 +252,14 @@ def bend_factors(X, *, hessian: bool = True) -> BendFactors:
     zero = jnp.zeros_like(l)
     alpha = jnp.stack([l - t0, t0, -l, zero])
     beta = jnp.stack([l - t1, t1, zero, -l])
-    grad = alpha[:, None] * a0[None] + beta[:, None] * a1[None]  # (4, 3, *B)
+    # ∇θ_v = α_v a_0 + β_v a_1 per vertex, from factors kept in memory (not from stacked α, β:
+    # a stack inside a kernel is evaluated entry by entry).
+    a0k, a1k, lk, t0k, t1k = (keep(q, one) for q in (a0, a1, l, t0, t1))
+    grad = keep(jnp.stack([(lk - t0k) * a0k + (lk - t1k) * a1k, t0k * a0k + t1k * a1k, -lk * a0k,
+                           -lk * a1k]), one)
+    theta = keep(dihedral_angle(X), one)
     if not hessian:
-        return BendFactors(theta=dihedral_angle(X), grad=grad, hess=None)
+        return BendFactors(theta=theta, grad=grad, hess=None)
 
     z3 = jnp.zeros_like(e)
     eye = vec3.eye_like(e)
@@ -275,7 +282,7 @@ def bend_factors(X, *, hessian: bool = True) -> BendFactors:
     H = (alpha[:, None, None, None] * QN0[None] + beta[:, None, None, None] * QN1[None]
          + a0[None, :, None, None] * dalpha[:, None] + a1[None, :, None, None] * dbeta[:, None])
     Hs = 0.5 * (H + jnp.moveaxis(H, (0, 1), (2, 3)))
-    return BendFactors(theta=dihedral_angle(X), grad=grad, hess=Hs)
+    return BendFactors(theta=theta, grad=grad, hess=Hs)
 
 
 def _bend_coefficients(bf: BendFactors, params, k_weight, d_weight):
@@ -284,18 +291,19 @@ def _bend_coefficients(bf: BendFactors, params, k_weight, d_weight):
 
 
 def bend_blocks(bf: BendFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
-    """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v), as nested lists ``[v][w]`` of
-    ``(3, 3, *batch)`` blocks, of bending: k_weight·k_b(∇θ∇θᵀ + θ∇²θ) + d_weight·d_b ∇θ∇θᵀ (the θ∇²θ term is dropped
-    when ``jacobian="projected"``)."""
+    """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of bending, k_weight·k_b(∇θ∇θᵀ +
+    θ∇²θ) + d_weight·d_b ∇θ∇θᵀ (the θ∇²θ term is dropped when ``jacobian="projected"``), as
+    nested lists ``M[v][w][a][b]`` of ``(*batch)`` arrays like :func:`triangle_blocks`."""
     _check_jacobian(jacobian)
     c_g, c_h = _bend_coefficients(bf, params, k_weight, d_weight)
     g = _unstack2(bf.grad)
     cg = [[c_g * g[v][a] for a in range(3)] for v in range(4)]
-    H = None if jacobian == "projected" else [jnp.unstack(h, axis=1) for h in jnp.unstack(bf.hess)]
+    H = bf.hess
 
     def block(v, w):
-        gg = _stack33([[cg[v][a] * g[w][b] for b in range(3)] for a in range(3)])
-        return gg if H is None else gg + c_h * H[v][w]
+        if jacobian == "projected":
+            return [[cg[v][a] * g[w][b] for b in range(3)] for a in range(3)]
+        return [[cg[v][a] * g[w][b] + c_h * H[v, a, w, b] for b in range(3)] for a in range(3)]
 
     return _symmetric_blocks(block, 4)
 
@@ -395,8 +403,9 @@ def _force_terms(model, params, x, v, bend_hessian):
     """Factors, masked element forces (stretch, shear, stretch/shear damping, drag, bend,
     bend damping) in the model's element layouts, and the vertex gravity forces."""
     TL, BL = model.tri_layout, model.bend_layout
+    one = runtime_one(x)
     tf = triangle_factors(lay.gather(TL, x), model.tri_duv_inv, model.tri_area, params,
-                          model.area_scaling)
+                          model.area_scaling, one=one)
     V = lay.gather(TL, v)
     C_u, C_v, C_s = tf.C
     # Stretch: f_i = −k_st (C_u s cu_i ŵ_u + C_v s cv_i ŵ_v); shear: f_i = −k_sh C_s g_i.
@@ -404,15 +413,16 @@ def _force_terms(model, params, x, v, bend_hessian):
     Jv = tf.s * tf.cv[:, None] * tf.wv_hat[None]
     f_st = -params.k_stretch * (C_u * Ju + C_v * Jv)
     f_sh = -params.k_shear * C_s * tf.g
-    f_dt = -(params.d_stretch * (_contract(Ju, V) * Ju + _contract(Jv, V) * Jv)
-             + params.d_shear * _contract(tf.g, V) * tf.g)
+    # The rates Ċ are kept in memory: each is read by all 9 entries of its element's force.
+    Cdot_u, Cdot_v, Cdot_s = (keep(_contract(J, V), one) for J in (Ju, Jv, tf.g))
+    f_dt = -(params.d_stretch * (Cdot_u * Ju + Cdot_v * Jv) + params.d_shear * Cdot_s * tf.g)
     v_mean = (V[0] + V[1] + V[2]) / 3.0
-    fd = (-params.k_drag * tf.area * vec3.dot(tf.n_hat, v_mean) / 3.0) * tf.n_hat
+    fd = (-params.k_drag * tf.area * keep(vec3.dot(tf.n_hat, v_mean), one) / 3.0) * tf.n_hat
     f_dr = jnp.broadcast_to(fd[None], f_st.shape)
 
-    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian)
+    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian, one=one)
     f_b = -params.k_bend * bf.theta * bf.grad
-    f_db = -params.d_bend * _contract(bf.grad, lay.gather(BL, v)) * bf.grad
+    f_db = -params.d_bend * keep(_contract(bf.grad, lay.gather(BL, v)), one) * bf.grad
 
     f_st, f_sh, f_dt, f_dr = (lay.mask(TL, c) for c in (f_st, f_sh, f_dt, f_dr))
     f_b, f_db = lay.mask(BL, f_b), lay.mask(BL, f_db)

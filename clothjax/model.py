@@ -33,6 +33,7 @@ class ClothModel(eqx.Module):
     structure: block-sparse pattern of the implicit system.
     filter_S: ``(n_vert, 3, 3)`` position-constraint filter (I free, I−nnᵀ plane,
         ddᵀ line, 0 pinned). Constrained directions are held at zero velocity.
+    constrained: ``(n_constrained,)`` the vertices whose ``filter_S`` is not I.
     colliders: tuple of :class:`~clothjax.colliders.Collider`.
     gravity: ``(3,)`` m/s².
     contact_thickness: collision skin, m.
@@ -50,6 +51,7 @@ class ClothModel(eqx.Module):
     tri_duv_inv: Float[Array, "... 2 2"]
     tri_area: Float[Array, "..."]
     filter_S: Float[Array, "n_vert 3 3"]
+    constrained: Int[Array, " n_constrained"]
     colliders: tuple[Collider, ...]
     gravity: Float[Array, "3"]
     contact_thickness: Float[Array, ""]
@@ -155,6 +157,8 @@ def make_model(mesh: Mesh, *, pins: Sequence[int] = (), plane_constraints=None,
                       tri_duv_inv=jnp.asarray(gather_constant(tri_layout, np.asarray(mesh.tri_duv_inv))),
                       tri_area=jnp.asarray(gather_constant(tri_layout, np.asarray(mesh.tri_area))),
                       filter_S=jnp.asarray(S),
+                      constrained=jnp.asarray(np.flatnonzero(np.any(np.abs(S - np.eye(3)) > 0, axis=(1, 2))),
+                                              dtype=jnp.int32),
                       colliders=tuple(colliders), gravity=jnp.asarray(gravity),
                       contact_thickness=jnp.asarray(float(contact_thickness)),
                       coarse=coarse,

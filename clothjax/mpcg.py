@@ -135,6 +135,26 @@ def filtered_blocks(cols, offsets, diag_k, blocks, S):
     return out.at[diag_k, :, :, jnp.arange(n)].add(jnp.moveaxis(eye - S, -1, 0))
 
 
+def filtered_blocks_at(cols, offsets, blocks, S, at):
+    """:func:`filtered_blocks` for banded (symmetric) storage when S_i = I at every vertex
+    not in ``at`` ``(m,)``: only the blocks of rows in ``at`` and of columns in ``at`` change,
+    (2K − 1)·m blocks, so they are filtered alone and written into a copy of A's (on
+    hanging66, with its 2 pins, ~0.15 instead of ~0.7 ms per step)."""
+    K = cols.shape[0]
+    o = jnp.asarray(offsets, dtype=at.dtype)[:, None]
+    rows = jnp.broadcast_to(at[None, :], (K, at.shape[0]))
+    # Row c − o_k's slot k has column c; where c − o_k < 0 there is no such row, and the
+    # entry repeats row c's own (same value, written twice).
+    mirror = jnp.where(rows - o >= 0, rows - o, rows)
+    kk = jnp.concatenate([jnp.arange(K)[:, None] + 0 * rows] * 2).reshape(-1)
+    ii = jnp.concatenate([rows, mirror]).reshape(-1)
+    Si, Sj = S[:, :, ii], S[:, :, cols[kk, ii]]
+    val = vec3.matmul(vec3.matmul(Si, jnp.moveaxis(blocks[kk, :, :, ii], 0, -1)), Sj)
+    eye = jnp.eye(3, dtype=S.dtype)[:, :, None]
+    val = val + jnp.where(kk == 0, eye - Si, 0.0)   # slot 0 is the diagonal
+    return blocks.at[kk, :, :, ii].set(jnp.moveaxis(val, -1, 0))
+
+
 def _operators(pattern, blocks, B, S9, pre):
     cols, offsets, diag_k = pattern
     A = lambda y: matvec_cols(cols, offsets, blocks, y)
@@ -191,7 +211,8 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
 
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                    derivative_tol: float | None = None, max_iter: int = 1500,
-                   method: str = "mpcg", product=None, coarse: CoarseSpace | None = None):
+                   method: str = "mpcg", product=None, coarse: CoarseSpace | None = None,
+                   filtered_at=None):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
@@ -210,6 +231,9 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         coarse: a :class:`~clothjax.coarse.CoarseSpace` adds its coarse correction to the
             block-Jacobi preconditioner (the two-level preconditioner of
             :mod:`clothjax.coarse`); ``None``: block Jacobi only.
+        filtered_at: optional ``(m,)`` vertices outside which S is I, for banded storage
+            (``structure.offsets``): Â is then A with only their rows and columns filtered
+            (:func:`filtered_blocks_at`). ``None``: S may differ from I anywhere.
 
     Returns:
         ``(Δv (n, 3), CGInfo)``.
@@ -231,7 +255,11 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         raise ValueError(f"filtered_solve: derivative_tol must be in (0, 1), got {derivative_tol!r}")
     # The filtered operator and the preconditioner are constants of the solve: its derivative
     # comes from dA·Δv, never from them.
-    B = lax.stop_gradient(filtered_blocks(structure.cols, structure.offsets, structure.diag_k, blocks, S9))
+    if filtered_at is not None and structure.offsets is not None:
+        B = filtered_blocks_at(structure.cols, structure.offsets, blocks, S9, jnp.asarray(filtered_at))
+    else:
+        B = filtered_blocks(structure.cols, structure.offsets, structure.diag_k, blocks, S9)
+    B = lax.stop_gradient(B)
     if coarse is None or method == "dense":
         pre = (lax.stop_gradient(P9), None, None, None)
     else:

@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import layout as lay
+from .materialise import keep, runtime_one
 
 
 class BlockStructure(eqx.Module):
@@ -103,8 +104,8 @@ def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, ben
 
     Args:
         diag: ``(3, 3, n_vert)`` per-vertex diagonal blocks.
-        tri_mat, bend_mat: element matrices as nested lists ``M[i][j]`` of ``(3, 3, *batch)``
-            blocks (:func:`clothjax.forces.triangle_blocks`), laid out as ``tri_layout`` /
+        tri_mat, bend_mat: element matrices as nested lists ``M[i][j][a][b]`` of ``(*batch)``
+            arrays (:func:`clothjax.forces.triangle_blocks`), laid out as ``tri_layout`` /
             ``bend_layout`` say.
     """
     if structure.offsets is not None and tri_layout.is_stencil and bend_layout.is_stencil:
@@ -114,7 +115,7 @@ def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, ben
     for M, L in ((tri_mat, tri_layout), (bend_mat, bend_layout)):
         for i in range(L.m):
             for j in range(L.m):
-                parts.append(lay.to_elements(L, M[i][j]).reshape(9, -1).T)
+                parts.append(lay.to_elements(L, stack_block(M[i][j])).reshape(9, -1).T)
     parts.append(diag.reshape(9, n).T)
     vals = jnp.concatenate(parts)
     # One spare row receives the blocks symmetric storage does not keep.
@@ -122,28 +123,41 @@ def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, ben
     return flat[:-1].reshape(n, K, 3, 3).transpose(1, 2, 3, 0)
 
 
+def stack_block(E) -> Float[Array, "3 3 *batch"]:
+    """One 3×3 block of an element matrix, nested lists ``E[a][b]`` of ``(*batch)`` arrays, as
+    an array."""
+    return jnp.stack([jnp.stack(row) for row in E])
+
+
 def _assemble_stencil(structure, diag, families):
     n = diag.shape[-1]
-    offsets = structure.offsets
-    k_of = {o: k for k, o in enumerate(offsets)}
-    lo = max(max(0, -min(min(d) for d in L.deltas)) for _, L in families)
-    hi = max(max(0, max(max(d) for d in L.deltas)) for _, L in families)
-    # The accumulators' padding rows (before row 0, after row n − 1) collect the blocks
-    # of invalid stencil slots (zeroed) and are cut off.
-    acc = [jnp.zeros((3, 3, n + lo + hi), diag.dtype) for _ in offsets]
+    k_of = {o: k for k, o in enumerate(structure.offsets)}
+    terms = [[[[] for b in range(3)] for a in range(3)] for _ in structure.offsets]
+    for a in range(3):
+        for b in range(3):
+            terms[k_of[0]][a][b].append(diag[a, b])
     for M, L in families:
-        # Unstacked by group (its transpose is a stack, not zero-padded slices).
-        per_group = [[jnp.unstack(M[i][j], axis=2) for j in range(L.m)] for i in range(L.m)]
         for g, d in enumerate(L.deltas):
             for i in range(L.m):
                 for j in range(L.m):
                     if d[j] < d[i]:
                         continue  # below the diagonal: the stored mirror is block (j, i)
-                    k = k_of[d[j] - d[i]]
-                    Mg = jnp.where(L.valid[g], per_group[i][j][g], 0.0)
-                    acc[k] = acc[k].at[:, :, lo + d[i]: lo + d[i] + n].add(Mg)
-    blocks = jnp.stack([a[:, :, lo: lo + n] for a in acc])
-    return blocks.at[k_of[0]].add(diag)
+                    for a in range(3):
+                        for b in range(3):
+                            Mg = jnp.where(L.valid[g], M[i][j][a][b][g], 0.0)
+                            terms[k_of[d[j] - d[i]]][a][b].append(_shift(Mg, d[i], n))
+    # One kernel computes the element entries and sums them into the slots; the result is
+    # kept in memory for its readers (the filtered copy, the products).
+    blocks = jnp.stack([jnp.stack([jnp.stack([sum(t) for t in row]) for row in T]) for T in terms])
+    return keep(blocks, runtime_one(diag))
+
+
+def _shift(a, s, n):
+    """``a`` moved by s rows along its last axis: out[..., t] = a[..., t − s], zero outside."""
+    pad = [(0, 0)] * (a.ndim - 1)
+    if s >= 0:
+        return jnp.pad(a, pad + [(s, 0)])[..., :n]
+    return jnp.pad(a, pad + [(0, -s)])[..., -s:]
 
 
 def matvec(structure: BlockStructure, blocks: Float[Array, "K 3 3 n_vert"],

@@ -215,7 +215,11 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     dv, info = filtered_solve(st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
                               derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol),
                               max_iter=cfg.cg_max_iter, method=cfg.method, product=product,
-                              coarse=model.coarse if cfg.preconditioner == "two_level" else None)
+                              coarse=model.coarse if cfg.preconditioner == "two_level" else None,
+                              # Without colliders S differs from I only at the model's
+                              # constrained vertices and the handles.
+                              filtered_at=None if model.colliders else jnp.concatenate(
+                                  [model.constrained, control.vertices.astype(model.constrained.dtype)]))
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:
