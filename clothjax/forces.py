@@ -136,18 +136,23 @@ def _outer(a, b):
     return a[:, None] * b[None, :]
 
 
-def triangle_factors(X, duv_inv, area, params, area_scaling, *, one=1.0) -> TriangleFactors:
-    """The factors at positions ``X (3, 3, *batch)``; ``one``: a :func:`~clothjax.materialise.runtime_one`
-    to keep w_u, w_v, C and g in memory for their many consumers (the force and block entries)."""
+def triangle_factors(X, duv_inv, area, params, area_scaling, *, one=1.0, valid=None) -> TriangleFactors:
+    """The factors at positions ``X (3, 3, *batch)``.
+
+    ``one``: a :func:`~clothjax.materialise.runtime_one`, to keep ŵ_u, ŵ_v, C, g and n̂ in
+    memory for their many consumers (the force and block entries). ``valid``: a stencil
+    layout's validity mask ``(*batch)``; those factors are then zero at its invalid slots, and
+    so is every force and block built from them (no mask per block entry)."""
+    kept = lambda a: keep(a if valid is None else jnp.where(valid, a, 0.0), one)
     cu, cv = uv_weights(duv_inv)
-    w_u, w_v = (keep(w, one) for w in deformation(X, duv_inv))
+    w_u, w_v = deformation(X, duv_inv)
     lu, lv = vec3.norm(w_u), vec3.norm(w_v)
     s = area_factor(area, area_scaling)
-    C = tuple(keep(c, one) for c in (s * (lu - params.b_u), s * (lv - params.b_v), s * vec3.dot(w_u, w_v)))
-    g = keep(jnp.stack([s * (cu[i] * w_v + cv[i] * w_u) for i in range(3)]), one)
+    C = tuple(kept(c) for c in (s * (lu - params.b_u), s * (lv - params.b_v), s * vec3.dot(w_u, w_v)))
+    g = kept(jnp.stack([s * (cu[i] * w_v + cv[i] * w_u) for i in range(3)]))
     nrm = vec3.cross(X[1] - X[0], X[2] - X[0])
-    return TriangleFactors(cu=cu, cv=cv, s=s, C=C, wu_hat=w_u / lu, wv_hat=w_v / lv, wu_len=lu,
-                           wv_len=lv, g=g, n_hat=nrm / vec3.norm(nrm), area=area)
+    return TriangleFactors(cu=cu, cv=cv, s=s, C=C, wu_hat=kept(w_u / lu), wv_hat=kept(w_v / lv), wu_len=lu,
+                           wv_len=lv, g=g, n_hat=kept(nrm / vec3.norm(nrm)), area=area)
 
 
 def _check_jacobian(jacobian):
@@ -238,9 +243,10 @@ def _unstack2(a):
     return [jnp.unstack(r) for r in jnp.unstack(a)]
 
 
-def bend_factors(X, *, hessian: bool = True, one=1.0) -> BendFactors:
+def bend_factors(X, *, hessian: bool = True, one=1.0, valid=None) -> BendFactors:
     """θ, its gradient and (if ``hessian``) its Hessian in closed form (module docstring), at
-    positions ``X (4, 3, *batch)``; ``one`` as in :func:`triangle_factors`."""
+    positions ``X (4, 3, *batch)``; ``one`` and ``valid`` as in :func:`triangle_factors` (for
+    θ and ∇θ)."""
     e = X[1] - X[0]
     d0, d1 = X[2] - X[0], X[3] - X[0]
     n0, n1 = vec3.cross(e, d0), vec3.cross(d1, e)
@@ -255,9 +261,9 @@ def bend_factors(X, *, hessian: bool = True, one=1.0) -> BendFactors:
     # ∇θ_v = α_v a_0 + β_v a_1 per vertex, from factors kept in memory (not from stacked α, β:
     # a stack inside a kernel is evaluated entry by entry).
     a0k, a1k, lk, t0k, t1k = (keep(q, one) for q in (a0, a1, l, t0, t1))
-    grad = keep(jnp.stack([(lk - t0k) * a0k + (lk - t1k) * a1k, t0k * a0k + t1k * a1k, -lk * a0k,
-                           -lk * a1k]), one)
-    theta = keep(dihedral_angle(X), one)
+    kept = lambda a: keep(a if valid is None else jnp.where(valid, a, 0.0), one)
+    grad = kept(jnp.stack([(lk - t0k) * a0k + (lk - t1k) * a1k, t0k * a0k + t1k * a1k, -lk * a0k, -lk * a1k]))
+    theta = kept(dihedral_angle(X))
     if not hessian:
         return BendFactors(theta=theta, grad=grad, hess=None)
 
@@ -353,7 +359,8 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
     if jacobian == "exact":
         H = bf.hess
         y_bend = y_bend + c_h * sum(H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
-    return lay.scatter(TL, lay.mask(TL, y_tri), n) + lay.scatter(BL, lay.mask(BL, y_bend), n)
+    # Zero at invalid stencil slots already: the factors are (:func:`_force_terms`).
+    return lay.scatter(TL, y_tri, n) + lay.scatter(BL, y_bend, n)
 
 
 def _contract(J, V):
@@ -400,12 +407,13 @@ def force_terms_finite(model, params, x, v) -> Bool[Array, " 6"]:
 
 
 def _force_terms(model, params, x, v, bend_hessian):
-    """Factors, masked element forces (stretch, shear, stretch/shear damping, drag, bend,
+    """Factors, element forces (zero at invalid stencil slots: stretch, shear, stretch/shear damping, drag, bend,
     bend damping) in the model's element layouts, and the vertex gravity forces."""
     TL, BL = model.tri_layout, model.bend_layout
     one = runtime_one(x)
+    # The factors are zero at the stencil layouts' invalid slots, and so are the forces.
     tf = triangle_factors(lay.gather(TL, x), model.tri_duv_inv, model.tri_area, params,
-                          model.area_scaling, one=one)
+                          model.area_scaling, one=one, valid=TL.valid)
     V = lay.gather(TL, v)
     C_u, C_v, C_s = tf.C
     # Stretch: f_i = −k_st (C_u s cu_i ŵ_u + C_v s cv_i ŵ_v); shear: f_i = −k_sh C_s g_i.
@@ -420,12 +428,9 @@ def _force_terms(model, params, x, v, bend_hessian):
     fd = (-params.k_drag * tf.area * keep(vec3.dot(tf.n_hat, v_mean), one) / 3.0) * tf.n_hat
     f_dr = jnp.broadcast_to(fd[None], f_st.shape)
 
-    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian, one=one)
+    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian, one=one, valid=BL.valid)
     f_b = -params.k_bend * bf.theta * bf.grad
     f_db = -params.d_bend * keep(_contract(bf.grad, lay.gather(BL, v)), one) * bf.grad
-
-    f_st, f_sh, f_dt, f_dr = (lay.mask(TL, c) for c in (f_st, f_sh, f_dt, f_dr))
-    f_b, f_db = lay.mask(BL, f_b), lay.mask(BL, f_db)
     f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
     return tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g)
 

@@ -109,13 +109,22 @@ def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int):
     return y, CGInfo(iterations=it, residual=rel, converged=rel <= tol)
 
 
-def _filter_rhs(S9, y):
-    """S y for a right-hand side, as a batched dot: XLA:CPU then computes y once into a
-    buffer. As an element-wise product (``vec3.matvec``) it fuses y into the filter and
-    re-evaluates each of y's components (block products, the caller's right-hand side and
-    its transposes) once per output component: on hanging66 that fusion took ~4 ms of a
-    ~30 ms step. (``lax.optimization_barrier`` does not stop it: XLA:CPU removes barriers
-    before fusion.)"""
+def _filter_rhs(S9, y, at=None):
+    """S y for a right-hand side. With ``at`` (the vertices outside which S = I) only those
+    columns change: a gather and a scatter of a few columns. Otherwise as a batched dot:
+    XLA:CPU then computes y once into a buffer. As an element-wise product (``vec3.matvec``)
+    it fuses y into the filter and re-evaluates each of y's components (block products, the
+    caller's right-hand side and its transposes) once per output component: on hanging66
+    that fusion took ~4 ms of a ~30 ms step. (``lax.optimization_barrier`` does not stop it:
+    XLA:CPU removes barriers before fusion.) The dot in turn wants y transposed, which cost
+    ~0.5 ms of a ~12 ms step."""
+    if at is not None:
+        # S y = y − (I − S) y, with (I − S) y zero outside ``at``: a scatter-add (linear and
+        # transposable, unlike a scatter-set), each column's share divided by how often it
+        # appears in ``at``.
+        eye = jnp.eye(3, dtype=S9.dtype)[:, :, None]
+        times = jnp.zeros(y.shape[-1], y.dtype).at[at].add(1.0)[at]
+        return y.at[:, at].add(-vec3.matvec(eye - S9[:, :, at], y[:, at]) / times)
     return jnp.einsum("abn,bn->an", S9, y)
 
 
@@ -160,7 +169,7 @@ def _operators(pattern, blocks, B, S9, pre):
     A = lambda y: matvec_cols(cols, offsets, blocks, y)
     filt = lambda y: vec3.matvec(S9, y)
     op = lambda y: matvec_cols(cols, offsets, B, y)
-    P9, coarse, factor, ok = pre
+    P9, coarse, factor, ok, _ = pre
     if coarse is None:
         precond = lambda r: vec3.matvec(P9, r)
     else:
@@ -172,7 +181,7 @@ def _operators(pattern, blocks, B, S9, pre):
 def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args):
     tol, max_iter, method, _ = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
-    rhs = _filter_rhs(S9, b - A(z))
+    rhs = _filter_rhs(S9, b - A(z), pre[4])
     if method == "dense":
         y, info = _dense_solve(op, rhs)
     else:
@@ -195,7 +204,7 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
         # dA·Δv from the matrix-free product's own tangent: cheaper than the tangent of the
         # assembled blocks, and its transpose never touches the block assembly.
         dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (d_product_args,))[1]
-    t_rhs = _filter_rhs(S9, db - A(dz) - dA_dv)
+    t_rhs = _filter_rhs(S9, db - A(dz) - dA_dv, pre[4])
 
     def solve(o, r):
         if method == "dense":
@@ -231,9 +240,10 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         coarse: a :class:`~clothjax.coarse.CoarseSpace` adds its coarse correction to the
             block-Jacobi preconditioner (the two-level preconditioner of
             :mod:`clothjax.coarse`); ``None``: block Jacobi only.
-        filtered_at: optional ``(m,)`` vertices outside which S is I, for banded storage
-            (``structure.offsets``): Â is then A with only their rows and columns filtered
-            (:func:`filtered_blocks_at`). ``None``: S may differ from I anywhere.
+        filtered_at: optional ``(m,)`` vertices outside which S is I: the right-hand sides
+            are then filtered there only, and with banded storage (``structure.offsets``) Â
+            is A with only their rows and columns filtered (:func:`filtered_blocks_at`).
+            ``None``: S may differ from I anywhere.
 
     Returns:
         ``(Δv (n, 3), CGInfo)``.
@@ -255,16 +265,17 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         raise ValueError(f"filtered_solve: derivative_tol must be in (0, 1), got {derivative_tol!r}")
     # The filtered operator and the preconditioner are constants of the solve: its derivative
     # comes from dA·Δv, never from them.
-    if filtered_at is not None and structure.offsets is not None:
-        B = filtered_blocks_at(structure.cols, structure.offsets, blocks, S9, jnp.asarray(filtered_at))
+    at = None if filtered_at is None else jnp.asarray(filtered_at)
+    if at is not None and structure.offsets is not None:
+        B = filtered_blocks_at(structure.cols, structure.offsets, blocks, S9, at)
     else:
         B = filtered_blocks(structure.cols, structure.offsets, structure.diag_k, blocks, S9)
     B = lax.stop_gradient(B)
     if coarse is None or method == "dense":
-        pre = (lax.stop_gradient(P9), None, None, None)
+        pre = (lax.stop_gradient(P9), None, None, None, at)
     else:
         factor, ok = coarse_factor(coarse, B, S9)
-        pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok)
+        pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok, at)
     dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol), product_fn, structure.cols,
                       structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T, product_args)
     return dv.T.reshape(n, 3), info

@@ -106,7 +106,8 @@ def assemble(structure: BlockStructure, diag, tri_mat, bend_mat, tri_layout, ben
         diag: ``(3, 3, n_vert)`` per-vertex diagonal blocks.
         tri_mat, bend_mat: element matrices as nested lists ``M[i][j][a][b]`` of ``(*batch)``
             arrays (:func:`clothjax.forces.triangle_blocks`), laid out as ``tri_layout`` /
-            ``bend_layout`` say.
+            ``bend_layout`` say. In a stencil layout they must be zero at the invalid slots
+            (they are when built from :func:`clothjax.forces.element_terms`' factors).
     """
     if structure.offsets is not None and tri_layout.is_stencil and bend_layout.is_stencil:
         return _assemble_stencil(structure, diag, ((tri_mat, tri_layout), (bend_mat, bend_layout)))
@@ -144,8 +145,7 @@ def _assemble_stencil(structure, diag, families):
                         continue  # below the diagonal: the stored mirror is block (j, i)
                     for a in range(3):
                         for b in range(3):
-                            Mg = jnp.where(L.valid[g], M[i][j][a][b][g], 0.0)
-                            terms[k_of[d[j] - d[i]]][a][b].append(_shift(Mg, d[i], n))
+                            terms[k_of[d[j] - d[i]]][a][b].append(_shift(M[i][j][a][b][g], d[i], n))
     # One kernel computes the element entries and sums them into the slots; the result is
     # kept in memory for its readers (the filtered copy, the products).
     blocks = jnp.stack([jnp.stack([jnp.stack([sum(t) for t in row]) for row in T]) for T in terms])

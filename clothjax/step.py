@@ -168,9 +168,10 @@ def _system_product(jacobian, args, u):
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _apply_system(offsets, product_fn, cols, blocks, product_args, u):
-    """A u ``(n, 3)`` from the assembled blocks (one block product); its derivatives come from
-    the matrix-free ``product_fn`` (the blocks' own tangent is never formed or transposed)."""
-    return matvec_cols(cols, offsets, blocks, u.T).T
+    """A u for component rows ``u (3, n)`` from the assembled blocks (one block product); its
+    derivatives come from the matrix-free ``product_fn`` (the blocks' own tangent is never
+    formed or transposed)."""
+    return matvec_cols(cols, offsets, blocks, u)
 
 
 @_apply_system.defjvp
@@ -178,7 +179,7 @@ def _apply_system_jvp(offsets, product_fn, primals, tangents):
     cols, blocks, args, u = primals
     _, _, d_args, du = tangents
     y = _apply_system(offsets, product_fn, cols, blocks, args, u)
-    return y, jax.jvp(product_fn, (args, u), (d_args, du))[1]
+    return y, jax.jvp(product_fn, (args, u.T), (d_args, du.T))[1].T
 
 
 def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
@@ -200,15 +201,19 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
     # from it instead of differentiating the block assembly.
     product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
-    A_mv = lambda y: _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], y)
+    A_rows = lambda y: _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], y)
     if cfg.integrator in U_IS_C_TIMES_V:
         # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
         # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one
         # block product instead of the O(m)-per-element product (~10 % of a forward step).
-        Ku = lin.c * (m[:, None] * v - a * terms.f_damp - A_mv(v)) / b
+        # Built as component rows (3, n), the solve's layout: the block product's output is
+        # then never transposed (a transposed product kernel cost ~0.7 ms per hanging66 step).
+        w = lin.gamma * lin.c / b
+        rhs = (m[:, None] * lin.m_term + lin.gamma * terms.f + w * (m[:, None] * v - a * terms.f_damp)).T
+        rhs = (rhs - w * A_rows(v.T)).T
     else:
         Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
-    rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
+        rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
@@ -224,7 +229,7 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     impulse = jnp.zeros_like(m)
     if model.colliders:
         # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s.
-        J_n = jnp.where(contact, jnp.sum((A_mv(dv) - rhs) * normal, axis=1), 0.0)
+        J_n = jnp.where(contact, jnp.sum((A_rows(dv.T).T - rhs) * normal, axis=1), 0.0)
         vn = jnp.sum(v_new * normal, axis=1, keepdims=True)
         vt = v_new - vn * normal
         vt_norm = jnp.sqrt(jnp.sum(vt * vt, axis=1) + 1e-30)
