@@ -18,8 +18,12 @@ makes and the storage the solve streams through.
 
 Assembly adds element matrices into their slots: with stencil element layouts
 (:mod:`clothjax.layout`) on a banded pattern, block (i, j) of group g with
-δ_j ≥ δ_i lands in the slot of offset δ_j − δ_i, shifted by δ_i rows — shifted slice
-additions only (its mirror block (j, i) = (i, j)ᵀ is not stored); in general, one
+δ_j ≥ δ_i lands in the slot of offset δ_j − δ_i, shifted by δ_i rows (its mirror block
+(j, i) = (i, j)ᵀ is not stored). Each slot entry is then a sum of shifted element entries,
+and the element entries come in unstacked, as expressions of the element factors: XLA
+computes them inside the one kernel that sums them (on hanging66 this replaced ~14 MB of
+materialised element blocks and 33 in-place slice additions per step; the step went from
+~14 to ~10 ms with the factor changes of :mod:`clothjax.materialise`). In general, one
 scatter-add per step, with index maps computed once in numpy.
 """
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import clothjax as cj
-from clothjax import forces, sparse
+from clothjax import forces, mpcg, sparse
 from clothjax.mpcg import filtered_solve
 
 from .helpers import perturbed_grid
@@ -42,16 +42,23 @@ def _constraints(n, rng):
     return S, z
 
 
+# The constrained vertices of _constraints, one of them twice (a pinned handle appears in
+# both of the lists step() joins).
+CONSTRAINED = np.array([0, 3, 5, 3])
+
+
+@pytest.mark.parametrize("filtered_at", [None, CONSTRAINED])
 @pytest.mark.parametrize("two_level", [False, True])
 @pytest.mark.parametrize("permute", [False, True])
-def test_mpcg_matches_dense_constrained_solve(permute, two_level):
+def test_mpcg_matches_dense_constrained_solve(permute, two_level, filtered_at):
     model, blocks, b = _system(permute)
     n = model.n_vertices
     S, z = _constraints(n, np.random.default_rng(0))
     A = sparse.to_dense(model.structure, blocks)
     np.testing.assert_allclose(A, A.T, atol=1e-12 * np.abs(A).max())
     dv, info = filtered_solve(model.structure, blocks, jnp.asarray(b), jnp.asarray(S), jnp.asarray(z),
-                              tol=1e-12, max_iter=500, coarse=model.coarse if two_level else None)
+                              tol=1e-12, max_iter=500, coarse=model.coarse if two_level else None,
+                              filtered_at=filtered_at)
     dv = np.asarray(dv)
     assert bool(info.converged) and int(info.iterations) > 0
     # Reference: y = Δv − z in range(S) solving S A S y = S(b − A z).
@@ -69,6 +76,36 @@ def test_mpcg_matches_dense_constrained_solve(permute, two_level):
     r = (A @ dv.ravel() - b.ravel()).reshape(n, 3)
     free = [i for i in range(n) if i not in (0, 3, 5)]
     np.testing.assert_allclose(r[free], 0.0, atol=1e-9 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_filtering_at_the_constrained_vertices_only_changes_nothing(permute):
+    """Â and S(b − Az) computed at the vertices where S ≠ I only (banded storage: a copy of A
+    with those rows and columns filtered) equal the full filtering, and so do the solve's
+    derivatives (the sparse right-hand-side filter is transposed in reverse mode)."""
+    model, blocks, b = _system(permute, nx=4)
+    st, n = model.structure, model.n_vertices
+    S, z = _constraints(n, None)
+    S9 = mpcg.to_rows(jnp.asarray(S))
+    if st.offsets is not None:
+        full = mpcg.filtered_blocks(st.cols, st.offsets, st.diag_k, blocks, S9)
+        part = mpcg.filtered_blocks_at(st.cols, st.offsets, blocks, S9, jnp.asarray(CONSTRAINED))
+        np.testing.assert_array_equal(np.asarray(part), np.asarray(full))
+    c = jnp.asarray(np.random.default_rng(3).standard_normal((n, 3)))
+
+    def loss(bb, at):
+        dv, _ = filtered_solve(st, blocks, bb, jnp.asarray(S), jnp.asarray(z), tol=1e-12,
+                               max_iter=500, coarse=model.coarse, filtered_at=at)
+        return jnp.sum(dv * c)
+
+    bb = jnp.asarray(b)
+    np.testing.assert_allclose(float(loss(bb, CONSTRAINED)), float(loss(bb, None)), rtol=1e-10)
+    g_part, g_full = jax.grad(loss)(bb, CONSTRAINED), jax.grad(loss)(bb, None)
+    np.testing.assert_allclose(np.asarray(g_part), np.asarray(g_full), rtol=1e-8,
+                               atol=1e-10 * np.abs(np.asarray(g_full)).max())
+    t_part = jax.jvp(lambda y: loss(y, CONSTRAINED), (bb,), (c,))[1]
+    np.testing.assert_allclose(float(t_part), float(jax.jvp(lambda y: loss(y, None), (bb,), (c,))[1]),
+                               rtol=1e-8)
 
 
 def test_dense_method_agrees_with_mpcg():
