@@ -82,8 +82,6 @@ class CoarseSpace(eqx.Module):
         block stored for (i, j) and (j, i) at once) or nothing (the mirror of a block that
         general storage keeps twice).
     n_agg: number of aggregates (static).
-    symmetric: the block pattern stores only offsets ≥ 0, slot 0 the diagonal (static;
-        :mod:`clothjax.sparse`).
     tiles: for a mesh whose vertices are a raster of ``rows × cols`` (row-major, as
         :func:`~clothjax.mesh.grid_mesh` numbers them), ``(rows, cols, tile_rows, tile_cols)``:
         the aggregates are tiles of that raster, and sums over them are reshapes, not
@@ -95,7 +93,6 @@ class CoarseSpace(eqx.Module):
     pair: Int[Array, "K n_vert"]
     mode: Int[Array, "K n_vert"]
     n_agg: int = eqx.field(static=True)
-    symmetric: bool = eqx.field(static=True)
     tiles: tuple[int, int, int, int] | None = eqx.field(static=True)
 
 
@@ -171,7 +168,7 @@ def build_coarse_space(uv: np.ndarray, cols: np.ndarray, offsets, n_aggregates: 
     return CoarseSpace(aggregate=jnp.asarray(agg, jnp.int32),
                        count=jnp.asarray(np.bincount(agg, minlength=n_agg).astype(float)),
                        pair=jnp.asarray(pair, jnp.int32), mode=jnp.asarray(mode, jnp.int8),
-                       n_agg=n_agg, symmetric=offsets is not None, tiles=tiles)
+                       n_agg=n_agg, tiles=tiles)
 
 
 def _restrict(space: CoarseSpace, r):
@@ -219,12 +216,14 @@ def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9
     C = cnt * eye - G
     # Each stored block adds its diagonal entries to E's diagonal 0, 1 or 2 times.
     on_diag = space.pair == (space.aggregate * (N + 1))[None, :]
-    times = jnp.where(on_diag, jnp.where(space.mode == ADD_BOTH, 2.0, jnp.where(space.mode == ADD_NOTHING, 0.0, 1.0)), 0.0)
+    times = jnp.where(space.mode == ADD_BOTH, 2.0, jnp.where(space.mode == ADD_NOTHING, 0.0, 1.0))
+    times = jnp.where(on_diag, times, 0.0)
     E_diag = _restrict(space, jnp.stack([sum(times[k] * B[k, a, a] for k in range(K)) for a in range(3)]))
     d = E_diag - jnp.diagonal(C, axis1=1, axis2=2)
     s = jnp.sum(jnp.where(d > 0, d, 0.0)) / jnp.maximum(jnp.sum(d > 0), 1)
     R = (s / cnt - 1.0) * C
-    E = jax.ops.segment_sum(jnp.moveaxis(vals, -1, 1).reshape(-1, 9), space.pair.reshape(-1), num_segments=N * N)
+    E = jax.ops.segment_sum(jnp.moveaxis(vals, -1, 1).reshape(-1, 9), space.pair.reshape(-1),
+                            num_segments=N * N)
     E = E.at[jnp.arange(N) * (N + 1)].add(R.reshape(N, 9))
     E = E.reshape(N, N, 3, 3).transpose(0, 2, 1, 3).reshape(3 * N, 3 * N)
     L = cho_factor(E, lower=True)[0]

@@ -200,7 +200,8 @@ def _triangle_coefficients(tf: TriangleFactors, params, k_weight, d_weight, jaco
 def triangle_blocks(tf: TriangleFactors, params, k_weight, d_weight, *, jacobian: str = "exact"):
     """Element matrix k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of stretch, shear, their damping
     and drag (drag enters with ``d_weight``), as nested lists ``M[i][j][a][b]`` of ``(*batch)``
-    arrays: entry (a, b) of the 3×3 block of local vertices (i, j) (:func:`clothjax.sparse.stack_block` stacks one);
+    arrays: entry (a, b) of the 3×3 block of local vertices (i, j)
+    (:func:`clothjax.sparse.stack_block` stacks one);
     ``jacobian`` as in the module docstring."""
     _check_jacobian(jacobian)
     c = _triangle_coefficients(tf, params, k_weight, d_weight, jacobian)
@@ -407,7 +408,8 @@ def force_terms_finite(model, params, x, v) -> Bool[Array, " 6"]:
 
 
 def _force_terms(model, params, x, v, bend_hessian):
-    """Factors, element forces (zero at invalid stencil slots: stretch, shear, stretch/shear damping, drag, bend,
+    """Factors, element forces (zero at invalid stencil slots: stretch, shear, stretch/shear
+    damping, drag, bend,
     bend damping) in the model's element layouts, and the vertex gravity forces."""
     TL, BL = model.tri_layout, model.bend_layout
     one = runtime_one(x)
