@@ -136,6 +136,12 @@ def _outer(a, b):
     return a[:, None] * b[None, :]
 
 
+def _kept(a, one, valid):
+    """``a`` zeroed at a stencil layout's invalid slots (``valid`` ``(*batch)``, or ``None``)
+    and kept in memory (:func:`~clothjax.materialise.keep`)."""
+    return keep(a if valid is None else jnp.where(valid, a, 0.0), one)
+
+
 def triangle_factors(X, duv_inv, area, params, area_scaling, *, one=1.0, valid=None) -> TriangleFactors:
     """The factors at positions ``X (3, 3, *batch)``.
 
@@ -143,7 +149,7 @@ def triangle_factors(X, duv_inv, area, params, area_scaling, *, one=1.0, valid=N
     memory for their many consumers (the force and block entries). ``valid``: a stencil
     layout's validity mask ``(*batch)``; those factors are then zero at its invalid slots, and
     so is every force and block built from them (no mask per block entry)."""
-    kept = lambda a: keep(a if valid is None else jnp.where(valid, a, 0.0), one)
+    kept = lambda a: _kept(a, one, valid)
     cu, cv = uv_weights(duv_inv)
     w_u, w_v = deformation(X, duv_inv)
     lu, lv = vec3.norm(w_u), vec3.norm(w_v)
@@ -256,17 +262,18 @@ def bend_factors(X, *, hessian: bool = True, one=1.0, valid=None) -> BendFactors
     q0, q1 = vec3.dot(n0, n0), vec3.dot(n1, n1)
     a0, a1 = n0 / q0, n1 / q1
     t0, t1 = vec3.dot(d0, e_hat), vec3.dot(d1, e_hat)
-    zero = jnp.zeros_like(l)
-    alpha = jnp.stack([l - t0, t0, -l, zero])
-    beta = jnp.stack([l - t1, t1, zero, -l])
     # ∇θ_v = α_v a_0 + β_v a_1 per vertex, from factors kept in memory (not from stacked α, β:
     # a stack inside a kernel is evaluated entry by entry).
     a0k, a1k, lk, t0k, t1k = (keep(q, one) for q in (a0, a1, l, t0, t1))
-    kept = lambda a: keep(a if valid is None else jnp.where(valid, a, 0.0), one)
-    grad = kept(jnp.stack([(lk - t0k) * a0k + (lk - t1k) * a1k, t0k * a0k + t1k * a1k, -lk * a0k, -lk * a1k]))
-    theta = kept(dihedral_angle(X))
+    grad = _kept(jnp.stack([(lk - t0k) * a0k + (lk - t1k) * a1k, t0k * a0k + t1k * a1k, -lk * a0k,
+                            -lk * a1k]), one, valid)
+    theta = _kept(dihedral_angle(X), one, valid)
     if not hessian:
         return BendFactors(theta=theta, grad=grad, hess=None)
+
+    zero = jnp.zeros_like(l)
+    alpha = jnp.stack([l - t0, t0, -l, zero])
+    beta = jnp.stack([l - t1, t1, zero, -l])
 
     z3 = jnp.zeros_like(e)
     eye = vec3.eye_like(e)
@@ -408,9 +415,9 @@ def force_terms_finite(model, params, x, v) -> Bool[Array, " 6"]:
 
 
 def _force_terms(model, params, x, v, bend_hessian):
-    """Factors, element forces (zero at invalid stencil slots: stretch, shear, stretch/shear
-    damping, drag, bend,
-    bend damping) in the model's element layouts, and the vertex gravity forces."""
+    """Factors, element forces (stretch, shear, stretch/shear damping, drag, bend, bend
+    damping; zero at invalid stencil slots) in the model's element layouts, and the vertex
+    gravity forces."""
     TL, BL = model.tri_layout, model.bend_layout
     one = runtime_one(x)
     # The factors are zero at the stencil layouts' invalid slots, and so are the forces.

@@ -155,7 +155,7 @@ def filtered_blocks_at(cols, offsets, blocks, S, at):
     # Row c − o_k's slot k has column c; where c − o_k < 0 there is no such row, and the
     # entry repeats row c's own (same value, written twice).
     mirror = jnp.where(rows - o >= 0, rows - o, rows)
-    kk = jnp.concatenate([jnp.arange(K)[:, None] + 0 * rows] * 2).reshape(-1)
+    kk = jnp.tile(jnp.broadcast_to(jnp.arange(K)[:, None], rows.shape), (2, 1)).reshape(-1)
     ii = jnp.concatenate([rows, mirror]).reshape(-1)
     Si, Sj = S[:, :, ii], S[:, :, cols[kk, ii]]
     val = vec3.matmul(vec3.matmul(Si, jnp.moveaxis(blocks[kk, :, :, ii], 0, -1)), Sj)

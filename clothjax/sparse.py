@@ -197,7 +197,7 @@ def matvec_cols(cols, offsets, blocks, x):
         if offsets is not None and offsets[k] > 0:
             o = offsets[k]
             t = B[0] * x[0] + B[1] * x[1] + B[2] * x[2]  # (B_k,r)ᵀ x_r, lands on row r + o
-            y = y + jnp.pad(t, [(0, 0)] * (t.ndim - 1) + [(o, 0)])[..., :n]
+            y = y + _shift(t, o, n)
     return y
 
 
