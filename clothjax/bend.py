@@ -24,7 +24,8 @@ from . import vec3
 
 def dihedral_angle(X):
     """Signed dihedral angle θ (radians) across the shared edge of each bend quad."""
-    e = X[1] - X[0]
-    n0 = vec3.cross(e, X[2] - X[0])
-    n1 = vec3.cross(X[3] - X[0], e)
+    X0, X1, X2, X3 = vec3.parts(X)
+    e = X1 - X0
+    n0 = vec3.cross(e, X2 - X0)
+    n1 = vec3.cross(X3 - X0, e)
     return jnp.arctan2(vec3.dot(vec3.cross(n0, n1), e), vec3.norm(e) * vec3.dot(n0, n1))

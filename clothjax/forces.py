@@ -155,10 +155,12 @@ def triangle_factors(X, duv_inv, area, params, area_scaling, *, one=1.0, valid=N
     lu, lv = vec3.norm(w_u), vec3.norm(w_v)
     s = area_factor(area, area_scaling)
     C = tuple(kept(c) for c in (s * (lu - params.b_u), s * (lv - params.b_v), s * vec3.dot(w_u, w_v)))
-    g = kept(jnp.stack([s * (cu[i] * w_v + cv[i] * w_u) for i in range(3)]))
-    nrm = vec3.cross(X[1] - X[0], X[2] - X[0])
-    return TriangleFactors(cu=cu, cv=cv, s=s, C=C, wu_hat=kept(w_u / lu), wv_hat=kept(w_v / lv), wu_len=lu,
-                           wv_len=lv, g=g, n_hat=kept(nrm / vec3.norm(nrm)), area=area)
+    g = kept(jnp.stack([s * (cu_i * w_v + cv_i * w_u) for cu_i, cv_i in zip(vec3.parts(cu), vec3.parts(cv))]))
+    X0, X1, X2 = vec3.parts(X)
+    nrm = vec3.cross(X1 - X0, X2 - X0)
+    return TriangleFactors(cu=cu, cv=cv, s=s, C=C, wu_hat=kept(vec3.div(w_u, lu)),
+                           wv_hat=kept(vec3.div(w_v, lv)), wu_len=lu, wv_len=lv, g=g,
+                           n_hat=kept(vec3.div(nrm, vec3.norm(nrm))), area=area)
 
 
 def _check_jacobian(jacobian):
@@ -254,19 +256,21 @@ def bend_factors(X, *, hessian: bool = True, one=1.0, valid=None) -> BendFactors
     """θ, its gradient and (if ``hessian``) its Hessian in closed form (module docstring), at
     positions ``X (4, 3, *batch)``; ``one`` and ``valid`` as in :func:`triangle_factors` (for
     θ and ∇θ)."""
-    e = X[1] - X[0]
-    d0, d1 = X[2] - X[0], X[3] - X[0]
+    X0, X1, X2, X3 = vec3.parts(X)
+    e = X1 - X0
+    d0, d1 = X2 - X0, X3 - X0
     n0, n1 = vec3.cross(e, d0), vec3.cross(d1, e)
     l = vec3.norm(e)
-    e_hat = e / l
+    e_hat = vec3.div(e, l)
     q0, q1 = vec3.dot(n0, n0), vec3.dot(n1, n1)
-    a0, a1 = n0 / q0, n1 / q1
+    a0, a1 = vec3.div(n0, q0), vec3.div(n1, q1)
     t0, t1 = vec3.dot(d0, e_hat), vec3.dot(d1, e_hat)
     # ∇θ_v = α_v a_0 + β_v a_1 per vertex, from factors kept in memory (not from stacked α, β:
     # a stack inside a kernel is evaluated entry by entry).
     a0k, a1k, lk, t0k, t1k = (keep(q, one) for q in (a0, a1, l, t0, t1))
-    grad = _kept(jnp.stack([(lk - t0k) * a0k + (lk - t1k) * a1k, t0k * a0k + t1k * a1k, -lk * a0k,
-                            -lk * a1k]), one, valid)
+    sc = vec3.mul
+    grad = _kept(jnp.stack([sc(lk - t0k, a0k) + sc(lk - t1k, a1k), sc(t0k, a0k) + sc(t1k, a1k),
+                            sc(-lk, a0k), sc(-lk, a1k)]), one, valid)
     theta = _kept(dihedral_angle(X), one, valid)
     if not hessian:
         return BendFactors(theta=theta, grad=grad, hess=None)
@@ -278,8 +282,8 @@ def bend_factors(X, *, hessian: bool = True, one=1.0, valid=None) -> BendFactors
     z3 = jnp.zeros_like(e)
     eye = vec3.eye_like(e)
     # ∂n_k/∂x_w = [r_kw]× ; Q_k = ∂a_k/∂n_k = (I − 2 n̂n̂ᵀ)/‖n‖².
-    N0 = jnp.stack([X[2] - X[1], -d0, e, z3])
-    N1 = jnp.stack([X[1] - X[3], d1, z3, -e])
+    N0 = jnp.stack([X2 - X1, -d0, e, z3])
+    N1 = jnp.stack([X1 - X3, d1, z3, -e])
     Q0 = eye / q0 - 2.0 * _outer(n0, n0) / (q0 * q0)
     Q1 = eye / q1 - 2.0 * _outer(n1, n1) / (q1 * q1)
     QN0 = jnp.stack([vec3.matmul(Q0, vec3.skew(N0[w])) for w in range(4)], axis=1)  # [a, w, b]
@@ -349,21 +353,23 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
     TL, BL = layouts
     U = lay.gather(TL, u)
     c = _triangle_coefficients(tf, params, k_weight, d_weight, jacobian)
-    ubar_u = sum(tf.cu[i] * U[i] for i in range(3))
-    ubar_v = sum(tf.cv[i] * U[i] for i in range(3))
+    Ui = vec3.parts(U)
+    ubar_u = sum(c * u for c, u in zip(vec3.parts(tf.cu), Ui))
+    ubar_v = sum(c * u for c, u in zip(vec3.parts(tf.cv), Ui))
 
     def stretch_apply(w_hat, c_outer, c_eye, w):
-        return c_outer * vec3.dot(w_hat, w) * w_hat + c_eye * w
+        return vec3.mul(c_outer * vec3.dot(w_hat, w), w_hat) + vec3.mul(c_eye, w)
 
     Mu_u = stretch_apply(tf.wu_hat, c.outer_u, c.eye_u, ubar_u)
     Mv_v = stretch_apply(tf.wv_hat, c.outer_v, c.eye_v, ubar_v)
     gu = c.g * _contract(tf.g, U)
-    drag = c.drag * vec3.dot(tf.n_hat, U[0] + U[1] + U[2]) * tf.n_hat
-    y_tri = (tf.cu[:, None] * (Mu_u + c.s * ubar_v)[None] + tf.cv[:, None] * (Mv_v + c.s * ubar_u)[None]
-             + gu * tf.g + drag[None])
+    drag = vec3.mul(c.drag * vec3.dot(tf.n_hat, sum(Ui)), tf.n_hat)
+    y_tri = (vec3.mul(tf.cu[:, None], (Mu_u + vec3.mul(c.s, ubar_v))[None])
+             + vec3.mul(tf.cv[:, None], (Mv_v + vec3.mul(c.s, ubar_u))[None])
+             + vec3.mul(gu, tf.g) + vec3.spread(drag, 3))
     Ub = lay.gather(BL, u)
     c_g, c_h = _bend_coefficients(bf, params, k_weight, d_weight)
-    y_bend = c_g * _contract(bf.grad, Ub) * bf.grad
+    y_bend = vec3.mul(c_g * _contract(bf.grad, Ub), bf.grad)
     if jacobian == "exact":
         H = bf.hess
         y_bend = y_bend + c_h * sum(H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
@@ -373,7 +379,7 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
 
 def _contract(J, V):
     """Σ_i Σ_a J[i, a] V[i, a] for ``(m, 3, *batch)`` arrays."""
-    return sum(vec3.dot(J[i], V[i]) for i in range(J.shape[0]))
+    return sum(vec3.dot(Ji, Vi) for Ji, Vi in zip(vec3.parts(J), vec3.parts(V)))
 
 
 def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementTerms:
@@ -426,20 +432,22 @@ def _force_terms(model, params, x, v, bend_hessian):
     V = lay.gather(TL, v)
     C_u, C_v, C_s = tf.C
     # Stretch: f_i = −k_st (C_u s cu_i ŵ_u + C_v s cv_i ŵ_v); shear: f_i = −k_sh C_s g_i.
-    Ju = tf.s * tf.cu[:, None] * tf.wu_hat[None]
-    Jv = tf.s * tf.cv[:, None] * tf.wv_hat[None]
-    f_st = -params.k_stretch * (C_u * Ju + C_v * Jv)
-    f_sh = -params.k_shear * C_s * tf.g
+    # Broadcasting products of differentiable factors are vec3.mul (its docstring says why).
+    sc = vec3.mul
+    Ju = sc(tf.s * tf.cu[:, None], tf.wu_hat[None])
+    Jv = sc(tf.s * tf.cv[:, None], tf.wv_hat[None])
+    f_st = -params.k_stretch * (sc(C_u, Ju) + sc(C_v, Jv))
+    f_sh = sc(-params.k_shear * C_s, tf.g)
     # The rates Ċ are kept in memory: each is read by all 9 entries of its element's force.
     Cdot_u, Cdot_v, Cdot_s = (keep(_contract(J, V), one) for J in (Ju, Jv, tf.g))
-    f_dt = -(params.d_stretch * (Cdot_u * Ju + Cdot_v * Jv) + params.d_shear * Cdot_s * tf.g)
-    v_mean = (V[0] + V[1] + V[2]) / 3.0
-    fd = (-params.k_drag * tf.area * keep(vec3.dot(tf.n_hat, v_mean), one) / 3.0) * tf.n_hat
-    f_dr = jnp.broadcast_to(fd[None], f_st.shape)
+    f_dt = -(params.d_stretch * (sc(Cdot_u, Ju) + sc(Cdot_v, Jv)) + sc(params.d_shear * Cdot_s, tf.g))
+    v_mean = sum(vec3.parts(V)) / 3.0
+    fd = sc(-params.k_drag * tf.area * keep(vec3.dot(tf.n_hat, v_mean), one) / 3.0, tf.n_hat)
+    f_dr = vec3.spread(fd, 3)
 
     bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian, one=one, valid=BL.valid)
-    f_b = -params.k_bend * bf.theta * bf.grad
-    f_db = -params.d_bend * keep(_contract(bf.grad, lay.gather(BL, v)), one) * bf.grad
+    f_b = sc(-params.k_bend * bf.theta, bf.grad)
+    f_db = sc(-params.d_bend * keep(_contract(bf.grad, lay.gather(BL, v)), one), bf.grad)
     f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
     return tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g)
 

@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Int
 
+from .materialise import keep, runtime_one
+
 
 class ElementLayout(eqx.Module):
     """Layout of one element family (triangles or bend quads).
@@ -122,10 +124,12 @@ def scatter(layout: ElementLayout, F, n: int):
         return jnp.zeros((n, c), F.dtype).at[layout.elems.reshape(-1)].add(vals)
     lo, hi = _pads(layout.deltas)
     out = jnp.zeros((c, n + lo + hi), F.dtype)
-    for i in range(layout.m):
-        for g, d in enumerate(layout.deltas):
-            out = out.at[:, lo + d[i]: lo + d[i] + n].add(F[i, :, g])
-    return out[:, lo: lo + n].T
+    # Unstacked, not indexed: reverse mode transposes an unstack into a stack, an index
+    # F[i, :, g] into a zero-padded copy of the whole of F (~2.6 MB per slot on hanging66).
+    for i, Fi in enumerate(jnp.unstack(F)):
+        for d, Fig in zip(layout.deltas, jnp.unstack(Fi, axis=1)):
+            out = out.at[:, lo + d[i]: lo + d[i] + n].add(Fig)
+    return keep(out[:, lo: lo + n], runtime_one(F)).T
 
 
 def to_elements(layout: ElementLayout, values):

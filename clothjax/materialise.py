@@ -19,12 +19,15 @@ XLA folds the division away and the code is merely slower.
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 
 def runtime_one(x):
     """Exactly 1.0, as a value XLA cannot fold at compile time (computed from ``x``'s first
     entry; 1.0 also when that entry is not finite)."""
-    x0 = jnp.ravel(x)[0]
+    # Constant in x, so no derivative flows back into x (reverse mode would otherwise pad a
+    # zero cotangent to x's full size for each call).
+    x0 = lax.stop_gradient(jnp.ravel(x)[0])
     return jnp.where(jnp.isfinite(x0), 1.0 + 0.0 * x0, 1.0)
 
 

@@ -142,6 +142,9 @@ def _assemble_stencil(structure, diag, families):
         for b in range(3):
             terms[k_of[0]][a][b].append(diag[a, b])
     for M, L in families:
+        # Each entry's groups unstacked once (reverse mode transposes an unstack into one
+        # stack, but an index into a zero-padded copy of the entry per group).
+        M = [[[[jnp.unstack(e) for e in row] for row in Mij] for Mij in Mi] for Mi in M]
         for g, d in enumerate(L.deltas):
             for i in range(L.m):
                 for j in range(L.m):

@@ -46,8 +46,9 @@ def uv_weights(duv_inv):
 
 def deformation(X, duv_inv):
     """``(w_u, w_v)``, each ``(3, *batch)``, from positions ``X (3, 3, *batch)``."""
-    cu, cv = uv_weights(duv_inv)
-    return (cu[0] * X[0] + cu[1] * X[1] + cu[2] * X[2], cv[0] * X[0] + cv[1] * X[1] + cv[2] * X[2])
+    cu, cv = (vec3.parts(c) for c in uv_weights(duv_inv))
+    X0, X1, X2 = vec3.parts(X)
+    return (cu[0] * X0 + cu[1] * X1 + cu[2] * X2, cv[0] * X0 + cv[1] * X1 + cv[2] * X2)
 
 
 def conditions(X, duv_inv, area, b_u, b_v, area_scaling: str = "sqrt"):

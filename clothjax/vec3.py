@@ -8,16 +8,112 @@ contraction over a length-3 axis as an explicit sum of slices.
 
 from __future__ import annotations
 
+from functools import partial
+
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
+
+
+def parts(a, axis=0):
+    """The slices of ``a`` along a small axis, as a tuple. Reverse mode transposes this
+    unstack into one stack, where indexing ``a[k]`` is transposed into a zero-padded copy of
+    the whole of ``a`` per slice: every contraction here is written on parts."""
+    return jnp.unstack(a, axis=axis)
+
+
+@jax.custom_jvp
+def mul(a, b):
+    """``a * b`` with broadcasting (the same values), differentiated slice by slice.
+
+    Reverse mode transposes a broadcast over the small leading axes (a per-element scalar
+    times a vector, say) into a reduction over those axes, and XLA:CPU hands such reductions
+    to a library kernel (YNNPACK) that ran several times slower here than the same sums
+    written out (benchmarks/RESULTS.md). Here the tangent is built per slice of the broadcast
+    axes instead, so its transpose is a sum of products in one fused loop. The primal
+    product is the plain broadcast one, so forward runs are unchanged."""
+    return a * b
+
+
+def _mul_parts(a, b):
+    """``a * b``, broadcasting on leading axes spelt out as stacks of slices."""
+    nd = max(a.ndim, b.ndim)
+    a = a.reshape((1,) * (nd - a.ndim) + a.shape)
+    b = b.reshape((1,) * (nd - b.ndim) + b.shape)
+    if a.shape == b.shape or nd == 0:
+        return a * b
+    if a.shape[0] == b.shape[0]:
+        return jnp.stack([_mul_parts(ai, bi) for ai, bi in zip(parts(a), parts(b))])
+    if a.shape[0] == 1:
+        return jnp.stack([_mul_parts(a[0], bi) for bi in parts(b)])
+    return jnp.stack([_mul_parts(ai, b[0]) for ai in parts(a)])
+
+
+def _mul_jvp(primals, tangents):
+    a, b = primals
+    da, db = tangents
+    return a * b, _sum_nonzero(_mul_parts(da, b) if _nonzero(da) else None,
+                               _mul_parts(a, db) if _nonzero(db) else None, a * b)
+
+
+@jax.custom_jvp
+def div(a, b):
+    """``a / b`` with broadcasting (the same values), differentiated slice by slice like
+    :func:`mul`: d(a/b) = da/b − (a/b)(db/b)."""
+    return a / b
+
+
+def _div_jvp(primals, tangents):
+    a, b = primals
+    da, db = tangents
+    out = a / b
+    return out, _sum_nonzero(_div_parts(da, b) if _nonzero(da) else None,
+                             -_mul_parts(out, db / b) if _nonzero(db) else None, out)
+
+
+def _div_parts(a, b):
+    """``a / b`` with ``b`` broadcast over a's leading axes as stacks of slices."""
+    if a.ndim <= b.ndim:
+        return a / b
+    return jnp.stack([_div_parts(ai, b) for ai in parts(a)])
+
+
+def _nonzero(t):
+    return not isinstance(t, SymbolicZero)
+
+
+def _sum_nonzero(x, y, like):
+    if x is None and y is None:
+        return jnp.zeros_like(like)
+    return x if y is None else (y if x is None else x + y)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(1,))
+def spread(a, k: int):
+    """``a`` repeated along a new leading axis of length ``k`` (a broadcast), differentiated like
+    :func:`mul`: its transpose is a sum of the k slices, not a reduction."""
+    return jnp.broadcast_to(a[None], (k,) + a.shape)
+
+
+@spread.defjvp
+def _spread_jvp(k, primals, tangents):
+    (a,), (da,) = primals, tangents
+    return spread(a, k), jnp.stack([da] * k)
+
+
+mul.defjvp(_mul_jvp, symbolic_zeros=True)
+div.defjvp(_div_jvp, symbolic_zeros=True)
 
 
 def dot(a, b):
     """a·b over the leading axis of ``(3, *batch)`` arrays."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    (a0, a1, a2), (b0, b1, b2) = parts(a), parts(b)
+    return a0 * b0 + a1 * b1 + a2 * b2
 
 
 def cross(a, b):
-    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    (a0, a1, a2), (b0, b1, b2) = parts(a), parts(b)
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def norm(a):
@@ -26,19 +122,20 @@ def norm(a):
 
 def skew(r):
     """``(3, 3, *batch)`` cross-product matrix [r]× with [r]× y = r × y."""
-    z = jnp.zeros_like(r[0])
-    return jnp.stack([jnp.stack([z, -r[2], r[1]]), jnp.stack([r[2], z, -r[0]]),
-                      jnp.stack([-r[1], r[0], z])])
+    r0, r1, r2 = parts(r)
+    z = jnp.zeros_like(r0)
+    return jnp.stack([jnp.stack([z, -r2, r1]), jnp.stack([r2, z, -r0]), jnp.stack([-r1, r0, z])])
 
 
 def matmul(X, Y):
     """Per-batch 3×3 products of ``(3, 3, *batch)`` matrices (explicit 3-term sum)."""
-    return sum(X[:, c][:, None] * Y[c][None] for c in range(3))
+    return sum(Xc[:, None] * Yc[None] for Xc, Yc in zip(parts(X, 1), parts(Y)))
 
 
 def matvec(M, y):
     """``(3, 3, *batch)`` times ``(3, *batch)``."""
-    return M[:, 0] * y[0] + M[:, 1] * y[1] + M[:, 2] * y[2]
+    (M0, M1, M2), (y0, y1, y2) = parts(M, 1), parts(y)
+    return M0 * y0 + M1 * y1 + M2 * y2
 
 
 def eye_like(a):
@@ -52,9 +149,8 @@ def inv(M):
 
     Element-wise, so XLA runs it as one loop (a batched LU is ~20× slower on CPU).
     Callers guarantee non-singular M (SPD blocks)."""
-    c0 = cross(M[:, 1], M[:, 2])   # columns of M: M[:, k] is column k as (3, *batch)
-    c1 = cross(M[:, 2], M[:, 0])
-    c2 = cross(M[:, 0], M[:, 1])
-    det = dot(M[:, 0], c0)
+    m0, m1, m2 = parts(M, 1)   # columns of M: M[:, k] is column k as (3, *batch)
+    c0, c1, c2 = cross(m1, m2), cross(m2, m0), cross(m0, m1)
+    det = dot(m0, c0)
     # Row k of M⁻¹ is (col_{k+1} × col_{k+2}) / det.
     return jnp.stack([c0, c1, c2]) / det
