@@ -4,6 +4,14 @@ XLA on CPU runs long element-wise loops far faster than batched tiny matrix
 products or reductions over short axes, so the force and CG code keeps vectors as
 ``(3, *batch)`` arrays and 3×3 matrices as ``(3, 3, *batch)``, and writes every
 contraction over a length-3 axis as an explicit sum of slices.
+
+Reverse mode needs the same care, because JAX transposes each forward operation: an index
+``a[k]`` into a zero-padded copy of the whole of ``a``, a broadcast over the small axes into a
+reduction over them (which XLA:CPU hands to a slower library kernel). So the slices are taken
+with :func:`parts` (an unstack, transposed into one stack), and products that broadcast a
+differentiable factor over small axes go through :func:`mul`, :func:`div` and :func:`spread`,
+whose primal values are the plain operations' and whose tangents are built slice by slice.
+On hanging66 this cut a one-step gradient from ~136 to ~72 ms (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
