@@ -372,7 +372,9 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
     y_bend = vec3.mul(c_g * _contract(bf.grad, Ub), bf.grad)
     if jacobian == "exact":
         H = bf.hess
-        y_bend = y_bend + c_h * sum(H[:, :, w, b] * Ub[w, b] for w in range(4) for b in range(3))
+        # Σ_w Σ_b H[:, :, w, b] u_wb, on parts (reverse mode pads each index of H to H's size).
+        y_bend = y_bend + vec3.mul(c_h, sum(Hwb * Ubwb for Hw, Ubw in zip(vec3.parts(H, 2), vec3.parts(Ub))
+                                            for Hwb, Ubwb in zip(vec3.parts(Hw, 2), vec3.parts(Ubw))))
     # Zero at invalid stencil slots already: the factors are (:func:`_force_terms`).
     return lay.scatter(TL, y_tri, n) + lay.scatter(BL, y_bend, n)
 
