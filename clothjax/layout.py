@@ -22,8 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Int
 
-from .materialise import keep, runtime_one
-
 
 class ElementLayout(eqx.Module):
     """Layout of one element family (triangles or bend quads).
@@ -126,12 +124,10 @@ def scatter(layout: ElementLayout, F, n: int):
     out = jnp.zeros((c, n + lo + hi), F.dtype)
     # Unstacked, not indexed: reverse mode transposes an unstack into a stack, an index
     # F[i, :, g] into a zero-padded copy of the whole of F (~2.6 MB per slot on hanging66).
-    # The sum is kept in memory, so that its cotangent, which every slot's slice reads in
-    # reverse mode, is computed once.
     for i, Fi in enumerate(jnp.unstack(F)):
         for d, Fig in zip(layout.deltas, jnp.unstack(Fi, axis=1)):
             out = out.at[:, lo + d[i]: lo + d[i] + n].add(Fig)
-    return keep(out[:, lo: lo + n], runtime_one(F)).T
+    return out[:, lo: lo + n].T
 
 
 def to_elements(layout: ElementLayout, values):

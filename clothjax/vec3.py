@@ -57,6 +57,7 @@ def _mul_parts(a, b):
     return jnp.stack([_mul_parts(ai, b[0]) for ai in parts(a)])
 
 
+@partial(mul.defjvp, symbolic_zeros=True)
 def _mul_jvp(primals, tangents):
     a, b = primals
     da, db = tangents
@@ -71,6 +72,7 @@ def div(a, b):
     return a / b
 
 
+@partial(div.defjvp, symbolic_zeros=True)
 def _div_jvp(primals, tangents):
     a, b = primals
     da, db = tangents
@@ -108,9 +110,6 @@ def _spread_jvp(k, primals, tangents):
     (a,), (da,) = primals, tangents
     return spread(a, k), jnp.stack([da] * k)
 
-
-mul.defjvp(_mul_jvp, symbolic_zeros=True)
-div.defjvp(_div_jvp, symbolic_zeros=True)
 
 
 def dot(a, b):
