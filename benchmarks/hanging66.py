@@ -4,6 +4,7 @@
                                    [--parts forward,grad,jacfwd,vmap] [--json out.json]
                                    [--cpu-cores 1] [--derivative-cg-tol 1e-6] [--checkpoint-every 2]
                                    [--preconditioner two_level|block_jacobi] [--coarse-aggregates 81]
+                                   [--derivative-warm-start 1|0]
 
 Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
 z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
@@ -17,7 +18,8 @@ which is faster than 2 on the 2-vCPU development machine; ``0`` keeps them all).
 ``checkpoint_every`` in frames of 10 steps (default 2; ``0``: each step rematerialised, no chunks).
 ``--preconditioner`` is ``SolverConfig.preconditioner`` and ``--coarse-aggregates`` the model's
 ``coarse_aggregates`` (:mod:`clothjax.coarse`), for every part (defaults: the library's; the
-vmap part's 16² cloth then gets no coarse space, hanging66 81).
+vmap part's 16² cloth then gets no coarse space, hanging66 81). ``--derivative-warm-start 0``
+starts every derivative solve from 0 (``SolverConfig.derivative_warm_start``; default 1).
 
 Each part runs in a fresh subprocess so its compile time and peak memory (max RSS)
 are its own. Parts:
@@ -124,6 +126,7 @@ def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every)
             "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
             "all_finite": bool(np.all(np.isfinite(list(gradient.values())))), "steps": steps,
             "derivative_cg_tol": solver["derivative_cg_tol"], "checkpoint_every": checkpoint_every,
+            "derivative_warm_start": solver["derivative_warm_start"],
             "coarse_aggregates": _n_aggregates(model),
             "gradient": gradient}
 
@@ -154,6 +157,7 @@ def _run_part(name, args):
            "--steps", str(args.steps), "--grad-steps", str(args.grad_steps), "--jacobian", args.jacobian,
            "--cpu-cores", str(args.cpu_cores), "--derivative-cg-tol", str(args.derivative_cg_tol),
            "--checkpoint-every", str(args.checkpoint_every), "--preconditioner", args.preconditioner,
+           "--derivative-warm-start", str(args.derivative_warm_start),
            *([] if args.coarse_aggregates is None else ["--coarse-aggregates", str(args.coarse_aggregates)])]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -175,6 +179,7 @@ def main(argv=None):
     ap.add_argument("--checkpoint-every", type=int, default=2)
     ap.add_argument("--preconditioner", choices=["two_level", "block_jacobi"], default=None)
     ap.add_argument("--coarse-aggregates", type=int, default=None)
+    ap.add_argument("--derivative-warm-start", type=int, choices=[0, 1], default=1)
     args = ap.parse_args(argv)
     from clothjax.step import SolverConfig
 
@@ -194,7 +199,8 @@ def main(argv=None):
         cores = use_cpu_cores(args.cpu_cores or None)
         jax.config.update("jax_enable_x64", True)
         solver = {"jacobian": args.jacobian, "preconditioner": args.preconditioner,
-                  "derivative_cg_tol": args.derivative_cg_tol}
+                  "derivative_cg_tol": args.derivative_cg_tol,
+                  "derivative_warm_start": bool(args.derivative_warm_start)}
         if args.part == "forward":
             out = part_forward(args.steps, args.repeats, solver, args.coarse_aggregates)
         elif args.part == "vmap":

@@ -22,11 +22,13 @@ solves. The iteration starts from a guess (the previous step's
 Δv, filtered); the stopping test stays relative to δ₀, as in B&W.
 
 Differentiation is implicit: a ``jax.custom_jvp`` gives the tangent
-dΔv = dz + Â⁻¹ S (db − A dz − dA Δv) (S is piecewise constant), solved by a
-cold-started PCG inside ``lax.custom_linear_solve(symmetric=True)``, which JAX can
-transpose for reverse mode. These derivative solves have their own tolerance
-(``derivative_tol``), tighter than the forward's: their errors accumulate over a rollout,
-and at the forward's ε = 0.01 a 100-step gradient can have the wrong sign (see
+dΔv = dz + Â⁻¹ S (db − A dz − dA Δv) (S is piecewise constant), solved by PCG inside
+``lax.custom_linear_solve(symmetric=True)``, which JAX can transpose for reverse mode. The
+derivative solves start from 0; along a rollout that threads ``derivative_carry``, the
+cotangent solves of reverse mode start from the later steps' solutions (see
+``_solve_jvp``). These derivative solves have their own tolerance (``derivative_tol``),
+tighter than the forward's: their errors accumulate over a rollout, and at the forward's
+ε = 0.01 a 100-step gradient can have the wrong sign (see
 :class:`clothjax.step.SolverConfig`). One that stops short of its tolerance at ``max_iter``
 returns NaN, so a derivative is never silently wrong. The caller may pass A also as a
 matrix-free product in differentiable arguments (``product=``); dA·Δv is then that
@@ -72,20 +74,29 @@ def to_rows(M):
     return jnp.moveaxis(M, 0, -1)
 
 
-def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int):
+def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int, guard_guess: bool = False):
     """PCG for an SPD operator from ``y0``; returns ``(y, CGInfo)``.
 
     Stops when rᵀP⁻¹r ≤ tol²·δ₀ with δ₀ = rhsᵀP⁻¹rhs (B&W's ε²δ₀ test, relative to the
     right-hand side, not to the initial residual), or after ``max_iter`` iterations.
+    ``guard_guess``: start from 0 instead where ``y0``'s residual is no smaller than the
+    right-hand side's (rᵀP⁻¹r ≥ δ₀) or not finite; costs nothing, as δ₀ is P⁻¹rhs's.
     """
     scale = jnp.max(jnp.abs(rhs))
     safe = jnp.where(scale > 0, scale, 1.0)
     b = rhs / safe
-    delta0 = jnp.sum(b * precond(b))
+    pb = precond(b)
+    delta0 = jnp.sum(b * pb)
     y = y0 / safe
     r = b - op(y)
     c = precond(r)
     delta = jnp.sum(r * c)
+    if guard_guess:
+        better = delta < delta0   # False for NaN
+        y = jnp.where(better, y, 0.0)
+        r = jnp.where(better, r, b)
+        c = jnp.where(better, c, pb)
+        delta = jnp.where(better, delta, delta0)
 
     def cond(st):
         _, _, _, delta, it = st
@@ -178,7 +189,8 @@ def _operators(pattern, blocks, B, S9, pre):
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
-def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args):
+def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args,
+           carry):
     tol, max_iter, method, _ = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
     rhs = _filter_rhs(S9, b - A(z), pre[4])
@@ -186,14 +198,14 @@ def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre,
         y, info = _dense_solve(op, rhs)
     else:
         y, info = pcg(op, rhs, precond, filt(guess - z), tol=tol, max_iter=max_iter)
-    return z + y, info
+    return z + y, info, carry
 
 
 @_solve.defjvp
 def _solve_jvp(offsets, options, product_fn, primals, tangents):
-    cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args = primals
-    _, _, d_blocks, _, db, dz, _, _, _, d_product_args = tangents
-    dv, info = _solve(offsets, options, product_fn, *primals)
+    cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args, carry = primals
+    _, _, d_blocks, _, db, dz, _, _, _, d_product_args, d_carry = tangents
+    dv, info, carry = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
     _, max_iter, method, derivative_tol = options
@@ -206,22 +218,55 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
         dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (d_product_args,))[1]
     t_rhs = _filter_rhs(S9, db - A(dz) - dA_dv, pre[4])
 
-    def solve(o, r):
+    def run(o, r, start):
         if method == "dense":
             return _dense_solve(o, r)[0]
-        y, d_info = pcg(o, r, precond, jnp.zeros_like(r), tol=derivative_tol, max_iter=max_iter)
+        y, d_info = pcg(o, r, precond, start, tol=derivative_tol, max_iter=max_iter,
+                        guard_guess=True)
         return jnp.where(d_info.converged, y, jnp.nan)
 
-    dy = lax.custom_linear_solve(op, t_rhs, solve, symmetric=True)
+    if carry is None:
+        dy = lax.custom_linear_solve(op, t_rhs, lambda o, r: run(o, r, jnp.zeros_like(r)),
+                                     symmetric=True)
+        d_carry = None
+    else:
+        # Warm-started cotangent solves. The carry is a (2, 3, n) zero threaded from each
+        # step's solve to the next one's; in reverse mode its cotangent carries the two later
+        # steps' cotangent solutions λ = Â⁻¹ȳ back, and this step's cotangent solve starts
+        # from their linear extrapolation 2c₀ − c₁. The solve is declared as a linear map of
+        # (r, c) with "matrix" (y, c) ↦ (Ây, c): forward, (r, c) ↦ (Â⁻¹r, c), started from
+        # 0; transposed, (ȳ, c) ↦ (Â⁻¹ȳ, [Â⁻¹ȳ, c₀]), started from 2c₀ − c₁. JAX's
+        # transpose of custom_linear_solve calls the transposed one on the cotangents. Only
+        # where CG starts depends on c, so each solution is Â⁻¹r to derivative_tol whatever c
+        # holds, and c's own output feeds nothing but the next solves' starts. (The 0·t_rhs
+        # keeps c a linear, not a constant, input when it enters as a symbolic zero:
+        # transposition needs that.) On hanging66's 100-step loss the cotangent solves took
+        # 81 iterations on average instead of 117 cold (93 from c₀ alone, 80 from a quadratic
+        # extrapolation). The same start for the tangent solves of forward mode (from the
+        # earlier steps' tangents) cut their iterations only from 126 to 119, and jacfwd was
+        # no faster (benchmarks/RESULTS.md), so they start from 0.
+        d_carry = d_carry + 0.0 * t_rhs[None]
+
+        def tangent_solve(_, rc):
+            r, c = rc
+            return run(op, r, jnp.zeros_like(r)), c
+
+        def cotangent_solve(_, rc):
+            r, c = rc
+            y = run(op, r, 2.0 * c[0] - c[1])
+            return y, jnp.stack([y, c[0]])
+
+        dy, d_carry = lax.custom_linear_solve(lambda yc: (op(yc[0]), yc[1]), (t_rhs, d_carry),
+                                              tangent_solve, cotangent_solve)
     zero_info = CGInfo(np.zeros((), jax.dtypes.float0), jnp.zeros_like(info.residual),
                        np.zeros((), jax.dtypes.float0))
-    return (dv, info), (dz + dy, zero_info)
+    return (dv, info, carry), (dz + dy, zero_info, d_carry)
 
 
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                    derivative_tol: float | None = None, max_iter: int = 1500,
                    method: str = "mpcg", product=None, coarse: CoarseSpace | None = None,
-                   filtered_at=None):
+                   filtered_at=None, derivative_carry=None):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
@@ -244,9 +289,12 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
             are then filtered there only, and with banded storage (``structure.offsets``) Â
             is A with only their rows and columns filtered (:func:`filtered_blocks_at`).
             ``None``: S may differ from I anywhere.
+        derivative_carry: optional ``(2, 3, n)`` zeros that warm-start the cotangent solves
+            of reverse mode across a chain of solves: pass each solve the carry the previous
+            one returned (see ``_solve_jvp``). ``None``: every derivative solve starts from 0.
 
     Returns:
-        ``(Δv (n, 3), CGInfo)``.
+        ``(Δv (n, 3), CGInfo)``, and the next ``derivative_carry`` when one was given.
     """
     if method not in ("mpcg", "dense"):
         raise ValueError(f"solver method must be 'mpcg' or 'dense', got {method!r}")
@@ -276,6 +324,12 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     else:
         factor, ok = coarse_factor(coarse, B, S9)
         pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok, at)
-    dv, info = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol), product_fn, structure.cols,
-                      structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T, product_args)
-    return dv.T.reshape(n, 3), info
+    if derivative_carry is not None and derivative_carry.shape != (2, 3, n):
+        raise ValueError(f"filtered_solve: derivative_carry must have shape (2, 3, {n}), "
+                         f"got {derivative_carry.shape}")
+    dv, info, carry = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol), product_fn,
+                             structure.cols, structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T,
+                             product_args, derivative_carry)
+    if derivative_carry is None:
+        return dv.T.reshape(n, 3), info
+    return dv.T.reshape(n, 3), info, carry

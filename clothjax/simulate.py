@@ -16,7 +16,7 @@ from .mpcg import SOLUTION_NAME
 from .params import ClothParams
 from .results import (FAILURE_TERMS, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError,
                       describe_failure)
-from .step import SolverConfig, StepStats, step
+from .step import SolverConfig, StepStats, step_carrying
 
 
 class Rollout(eqx.Module):
@@ -60,10 +60,12 @@ class _Carry(eqx.Module):
     failed_term: Int[Array, ""]
     result: Int[Array, ""]
     n_done: Int[Array, ""]
+    derivative_carry: Float[Array, "2 3 n_vert"] | None = None
 
 
 def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
-    new, stats = step(model, params, carry.state, control, dt, cfg)
+    new, stats, d_carry = step_carrying(model, params, carry.state, control, dt, cfg,
+                                        carry.derivative_carry)
     # A solve whose residual ends above its starting value (relative residual > 1) has broken
     # down (an indefinite system); its result is discarded like a non-finite one.
     solved = stats.cg_residual <= 1.0
@@ -81,7 +83,7 @@ def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
                   failed_step=jnp.where(newly, carry.n_done, carry.failed_step),
                   failed_term=jnp.where(newly, term, carry.failed_term),
                   result=jnp.where(newly, code, carry.result),
-                  n_done=carry.n_done + 1), stats
+                  n_done=carry.n_done + 1, derivative_carry=d_carry), stats
 
 
 _FORCE_TERM_PENDING = -2
@@ -119,7 +121,9 @@ def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, che
     carry = _Carry(state=state0, failed_step=jnp.where(init_ok, -1, 0),
                    failed_term=jnp.where(init_ok, -1, len(FAILURE_TERMS) - 1),
                    result=jnp.where(init_ok, SUCCESS, NONFINITE),
-                   n_done=jnp.zeros((), jnp.int32))
+                   n_done=jnp.zeros((), jnp.int32),
+                   derivative_carry=(jnp.zeros((2, 3, model.n_vertices), state0.x.dtype)
+                                     if cfg.derivative_warm_start and cfg.method == "mpcg" else None))
     if checkpoint_every is None:
         carry, out = jax.lax.scan(frame, carry, None, length=n_frames)
     else:

@@ -41,7 +41,7 @@ class SolverConfig:
         converges to (within ``cg_tol``).
     derivative_cg_tol: MPCG relative tolerance of the tangent (forward-mode) and cotangent
         (reverse-mode) solves of each step; they run at ``min(cg_tol, derivative_cg_tol)``.
-        They start cold (from 0) and their errors add up over a rollout's steps, so they need
+        Their errors add up over a rollout's steps, so they need
         a tighter tolerance than the forward solve: on hanging66's 100-step loss, solving them
         at the forward's 0.01 gave ∂L/∂k_bend = −0.84 with chunked checkpointing and +0.19
         without, against +0.144 and +0.140 converged; at 1e-4 every component was within
@@ -57,6 +57,12 @@ class SolverConfig:
         tight ``cg_tol``. A derivative solve that does not reach its
         tolerance within ``cg_max_iter`` iterations makes the derivative NaN rather than
         silently wrong.
+    derivative_warm_start: in a rollout (:func:`~clothjax.simulate.simulate`), start each
+        step's cotangent solve (reverse mode) from the linear extrapolation of the two later
+        steps' solutions instead of from 0, where its residual is smaller than the
+        right-hand side's (hanging66's 100-step gradient: 81 instead of 117 iterations per
+        cotangent solve, 12 % less time). Each solve still runs to ``derivative_cg_tol``;
+        only its iteration count changes. Tangent solves (forward mode) always start from 0.
     preconditioner: ``"two_level"`` (default: block Jacobi plus a coarse correction on vertex
         aggregates, :mod:`clothjax.coarse`, where the model has a coarse space; by default
         meshes of fewer than 2,000 vertices have none, see ``make_model``) or
@@ -77,6 +83,7 @@ class SolverConfig:
     guess_extrapolation: float = 0.5
     derivative_cg_tol: float = 1e-6
     preconditioner: str = "two_level"
+    derivative_warm_start: bool = True
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -93,6 +100,9 @@ class SolverConfig:
         if not (0.0 <= self.guess_extrapolation <= 1.0):
             raise ValueError("SolverConfig.guess_extrapolation must be in [0, 1], "
                              f"got {self.guess_extrapolation!r}")
+        if not isinstance(self.derivative_warm_start, bool):
+            raise ValueError("SolverConfig.derivative_warm_start must be True or False, "
+                             f"got {self.derivative_warm_start!r}")
         if self.preconditioner not in PRECONDITIONERS:
             raise ValueError(f"SolverConfig.preconditioner must be one of {PRECONDITIONERS}, "
                              f"got {self.preconditioner!r}")
@@ -184,6 +194,16 @@ def _apply_system_jvp(offsets, product_fn, primals, tangents):
 
 def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
     """Advance ``state`` by ``dt`` seconds; returns ``(new_state, StepStats)``."""
+    new_state, stats, _ = step_carrying(model, params, state, control, dt, cfg, None)
+    return new_state, stats
+
+
+def step_carrying(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig,
+                  derivative_carry):
+    """:func:`step` that also threads MPCG's ``derivative_carry`` (``(2, 3, n_vert)`` zeros, or
+    ``None``) from step to step, so that a rollout's cotangent solves start from the later
+    steps' solutions (see ``SolverConfig.derivative_warm_start``); returns
+    ``(new_state, StepStats, next_carry)``."""
     mesh, st = model.mesh, model.structure
     x, v = state.x, state.v
     h = jnp.asarray(dt, x.dtype)
@@ -217,14 +237,16 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
-    dv, info = filtered_solve(st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
-                              derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol),
-                              max_iter=cfg.cg_max_iter, method=cfg.method, product=product,
-                              coarse=model.coarse if cfg.preconditioner == "two_level" else None,
-                              # Without colliders S differs from I only at the model's
-                              # constrained vertices and the handles.
-                              filtered_at=None if model.colliders else jnp.concatenate(
-                                  [model.constrained, control.vertices.astype(model.constrained.dtype)]))
+    dv, info, *carry = filtered_solve(
+        st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
+        derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol), max_iter=cfg.cg_max_iter,
+        method=cfg.method, product=product,
+        coarse=model.coarse if cfg.preconditioner == "two_level" else None,
+        # Without colliders S differs from I only at the model's constrained vertices and
+        # the handles.
+        filtered_at=None if model.colliders else jnp.concatenate(
+            [model.constrained, control.vertices.astype(model.constrained.dtype)]),
+        derivative_carry=derivative_carry)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:
@@ -255,4 +277,4 @@ def step(model: ClothModel, params, state: State, control: Control, dt, cfg: Sol
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
                       has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv,
                       dv_prev=state.dv)
-    return new_state, stats
+    return new_state, stats, carry[0] if carry else None
