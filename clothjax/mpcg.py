@@ -23,7 +23,7 @@ solves. The iteration starts from a guess (the previous step's
 
 Differentiation is implicit: a ``jax.custom_jvp`` gives the tangent
 dΔv = dz + Â⁻¹ S (db − A dz − dA Δv) (S is piecewise constant), solved by PCG inside
-``lax.custom_linear_solve(symmetric=True)``, which JAX can transpose for reverse mode. The
+``lax.custom_linear_solve``, which JAX can transpose for reverse mode. The
 derivative solves start from 0; along a rollout that threads ``derivative_carry``, the
 cotangent solves of reverse mode start from the later steps' solutions (see
 ``_solve_jvp``). These derivative solves have their own tolerance (``derivative_tol``),
@@ -225,42 +225,38 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
                         guard_guess=True)
         return jnp.where(d_info.converged, y, jnp.nan)
 
-    if carry is None:
-        dy = lax.custom_linear_solve(op, t_rhs, lambda o, r: run(o, r, jnp.zeros_like(r)),
-                                     symmetric=True)
-        d_carry = None
-    else:
-        # Warm-started cotangent solves. The carry is a (2, 3, n) zero threaded from each
-        # step's solve to the next one's; in reverse mode its cotangent carries the two later
-        # steps' cotangent solutions λ = Â⁻¹ȳ back, and this step's cotangent solve starts
-        # from their linear extrapolation 2c₀ − c₁. The solve is declared as a linear map of
-        # (r, c) with "matrix" (y, c) ↦ (Ây, c): forward, (r, c) ↦ (Â⁻¹r, c), started from
-        # 0; transposed, (ȳ, c) ↦ (Â⁻¹ȳ, [Â⁻¹ȳ, c₀]), started from 2c₀ − c₁. JAX's
-        # transpose of custom_linear_solve calls the transposed one on the cotangents. Only
-        # where CG starts depends on c, so each solution is Â⁻¹r to derivative_tol whatever c
-        # holds, and c's own output feeds nothing but the next solves' starts. (The 0·t_rhs
-        # keeps c a linear, not a constant, input when it enters as a symbolic zero:
-        # transposition needs that.) On hanging66's 100-step loss the cotangent solves took
-        # 81 iterations on average instead of 117 cold (93 from c₀ alone, 80 from a quadratic
-        # extrapolation). The same start for the tangent solves of forward mode (from the
-        # earlier steps' tangents) cut their iterations only from 126 to 119, and jacfwd was
-        # no faster (benchmarks/RESULTS.md), so they start from 0.
-        d_carry = d_carry + 0.0 * t_rhs[None]
+    # Warm-started cotangent solves. The carry is a (2, 3, n) zero threaded from each step's
+    # solve to the next one's; in reverse mode its cotangent carries the two later steps'
+    # cotangent solutions λ = Â⁻¹ȳ back, and this step's cotangent solve starts from their
+    # linear extrapolation 2c₀ − c₁. The solve is declared as a linear map of (r, c) with
+    # "matrix" (y, c) ↦ (Ây, c): forward, (r, c) ↦ (Â⁻¹r, c), started from 0; transposed,
+    # (ȳ, c) ↦ (Â⁻¹ȳ, [Â⁻¹ȳ, c₀]), started from 2c₀ − c₁. JAX's transpose of
+    # custom_linear_solve calls the transposed one on the cotangents. Only where CG starts
+    # depends on c, so each solution is Â⁻¹r to derivative_tol whatever c holds, and c's own
+    # output feeds nothing but the next solves' starts. Without a carry, c is a zero that
+    # goes nowhere, so both solves start from 0. (The 0·t_rhs keeps c a linear, not a
+    # constant, input when it enters as a zero: transposition needs that.) On hanging66's
+    # 100-step loss the cotangent solves took 81 iterations on average instead of 117 cold
+    # (93 from c₀ alone, 80 from a quadratic extrapolation). The same start for the tangent
+    # solves of forward mode (from the earlier steps' tangents) cut their iterations only
+    # from 126 to 119, and jacfwd was no faster (benchmarks/RESULTS.md), so they start from 0.
+    c_in = jnp.zeros((2,) + t_rhs.shape, t_rhs.dtype) if carry is None else d_carry
+    c_in = c_in + 0.0 * t_rhs[None]
 
-        def tangent_solve(_, rc):
-            r, c = rc
-            return run(op, r, jnp.zeros_like(r)), c
+    def tangent_solve(_, rc):
+        r, c = rc
+        return run(op, r, jnp.zeros_like(r)), c
 
-        def cotangent_solve(_, rc):
-            r, c = rc
-            y = run(op, r, 2.0 * c[0] - c[1])
-            return y, jnp.stack([y, c[0]])
+    def cotangent_solve(_, rc):
+        r, c = rc
+        y = run(op, r, 2.0 * c[0] - c[1])
+        return y, jnp.stack([y, c[0]])
 
-        dy, d_carry = lax.custom_linear_solve(lambda yc: (op(yc[0]), yc[1]), (t_rhs, d_carry),
-                                              tangent_solve, cotangent_solve)
+    dy, c_out = lax.custom_linear_solve(lambda yc: (op(yc[0]), yc[1]), (t_rhs, c_in),
+                                        tangent_solve, cotangent_solve)
     zero_info = CGInfo(np.zeros((), jax.dtypes.float0), jnp.zeros_like(info.residual),
                        np.zeros((), jax.dtypes.float0))
-    return (dv, info, carry), (dz + dy, zero_info, d_carry)
+    return (dv, info, carry), (dz + dy, zero_info, None if carry is None else c_out)
 
 
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,

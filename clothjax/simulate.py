@@ -123,7 +123,7 @@ def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, che
                    result=jnp.where(init_ok, SUCCESS, NONFINITE),
                    n_done=jnp.zeros((), jnp.int32),
                    derivative_carry=(jnp.zeros((2, 3, model.n_vertices), state0.x.dtype)
-                                     if cfg.derivative_warm_start and cfg.method == "mpcg" else None))
+                                     if cfg.derivative_warm_start else None))
     if checkpoint_every is None:
         carry, out = jax.lax.scan(frame, carry, None, length=n_frames)
     else:
