@@ -4,7 +4,7 @@
                                    [--parts forward,grad,jacfwd,vmap] [--json out.json]
                                    [--cpu-cores 1] [--derivative-cg-tol 1e-6] [--checkpoint-every 2]
                                    [--preconditioner two_level|block_jacobi] [--coarse-aggregates 81]
-                                   [--derivative-warm-start 1|0]
+                                   [--derivative-warm-start 1|0] [--derivative-precision mixed|double]
 
 Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
 z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
@@ -19,7 +19,9 @@ which is faster than 2 on the 2-vCPU development machine; ``0`` keeps them all).
 ``--preconditioner`` is ``SolverConfig.preconditioner`` and ``--coarse-aggregates`` the model's
 ``coarse_aggregates`` (:mod:`clothjax.coarse`), for every part (defaults: the library's; the
 vmap part's 16² cloth then gets no coarse space, hanging66 81). ``--derivative-warm-start 0``
-starts every derivative solve from 0 (``SolverConfig.derivative_warm_start``; default 1).
+starts every derivative solve from 0 (``SolverConfig.derivative_warm_start``; default 1), and
+``--derivative-precision double`` runs their CG in float64 rather than float32 inside float64
+refinement (``SolverConfig.derivative_precision``; default: the SolverConfig default, mixed).
 
 Each part runs in a fresh subprocess so its compile time and peak memory (max RSS)
 are its own. Parts:
@@ -127,6 +129,7 @@ def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every)
             "all_finite": bool(np.all(np.isfinite(list(gradient.values())))), "steps": steps,
             "derivative_cg_tol": solver["derivative_cg_tol"], "checkpoint_every": checkpoint_every,
             "derivative_warm_start": solver["derivative_warm_start"],
+            "derivative_precision": solver["derivative_precision"],
             "coarse_aggregates": _n_aggregates(model),
             "gradient": gradient}
 
@@ -158,6 +161,7 @@ def _run_part(name, args):
            "--cpu-cores", str(args.cpu_cores), "--derivative-cg-tol", str(args.derivative_cg_tol),
            "--checkpoint-every", str(args.checkpoint_every), "--preconditioner", args.preconditioner,
            "--derivative-warm-start", str(args.derivative_warm_start),
+           "--derivative-precision", args.derivative_precision,
            *([] if args.coarse_aggregates is None else ["--coarse-aggregates", str(args.coarse_aggregates)])]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -180,6 +184,7 @@ def main(argv=None):
     ap.add_argument("--preconditioner", choices=["two_level", "block_jacobi"], default=None)
     ap.add_argument("--coarse-aggregates", type=int, default=None)
     ap.add_argument("--derivative-warm-start", type=int, choices=[0, 1], default=1)
+    ap.add_argument("--derivative-precision", choices=["mixed", "double"], default=None)
     args = ap.parse_args(argv)
     from clothjax.step import SolverConfig
 
@@ -187,6 +192,8 @@ def main(argv=None):
         args.derivative_cg_tol = SolverConfig().derivative_cg_tol
     if args.preconditioner is None:
         args.preconditioner = SolverConfig().preconditioner
+    if args.derivative_precision is None:
+        args.derivative_precision = SolverConfig().derivative_precision
     if args.coarse_aggregates is not None and args.coarse_aggregates < 0:
         ap.error(f"--coarse-aggregates must be >= 0, got {args.coarse_aggregates}")
     if args.checkpoint_every < 0:
@@ -200,7 +207,8 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
         solver = {"jacobian": args.jacobian, "preconditioner": args.preconditioner,
                   "derivative_cg_tol": args.derivative_cg_tol,
-                  "derivative_warm_start": bool(args.derivative_warm_start)}
+                  "derivative_warm_start": bool(args.derivative_warm_start),
+                  "derivative_precision": args.derivative_precision}
         if args.part == "forward":
             out = part_forward(args.steps, args.repeats, solver, args.coarse_aggregates)
         elif args.part == "vmap":

@@ -30,7 +30,9 @@ cotangent solves of reverse mode start from the later steps' solutions (see
 tighter than the forward's: their errors accumulate over a rollout, and at the forward's
 ε = 0.01 a 100-step gradient can have the wrong sign (see
 :class:`clothjax.step.SolverConfig`). One that stops short of its tolerance at ``max_iter``
-returns NaN, so a derivative is never silently wrong. The caller may pass A also as a
+returns NaN, so a derivative is never silently wrong. In float64 they can run their CG
+iterations in float32 inside float64 iterative refinement (``derivative_precision="mixed"``,
+:func:`refined_pcg`), which meets the same float64 tolerance at about half the memory traffic. The caller may pass A also as a
 matrix-free product in differentiable arguments (``product=``); dA·Δv is then that
 product's tangent at fixed Δv, and the assembled blocks are constants of the solve: in reverse mode only the O(m)
 product per element is transposed, not the O(m²) block assembly (measured on a 33²
@@ -59,6 +61,8 @@ from .sparse import diagonal_blocks, matvec_cols, shifted
 
 
 SOLUTION_NAME = "mpcg_solution"
+
+DERIVATIVE_PRECISIONS = ("double", "mixed")
 
 
 class CGInfo(NamedTuple):
@@ -115,9 +119,95 @@ def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int, guard_guess: bool = 
         return y, r, s + beta * c, delta_new, it + 1
 
     y, r, _, delta, it = lax.while_loop(cond, body, (y, r, c, delta, jnp.zeros((), jnp.int32)))
-    rel = jnp.where(delta0 > 0, jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0)), 0.0)
-    y = jnp.where(delta0 > 0, y, 0.0) * safe
-    return y, CGInfo(iterations=it, residual=rel, converged=rel <= tol)
+    rel = jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0))
+    return _unscale(y, rel, delta0, safe, it, tol)
+
+
+def _unscale(y, rel, delta0, safe, iterations, tol):
+    """Undo the right-hand side's scaling. A zero right-hand side has the solution 0; a
+    non-finite one (δ₀ NaN) gives a NaN residual, so the solve is not converged."""
+    rel = jnp.where(delta0 > 0, rel, jnp.where(delta0 == 0, 0.0, jnp.nan))
+    y = jnp.where(delta0 == 0, 0.0, y) * safe
+    return y, CGInfo(iterations=iterations, residual=rel, converged=rel <= tol)
+
+
+INNER_TOL = 1e-3
+"""Each refinement round's float32 PCG tolerance in :func:`refined_pcg` (or what is left)."""
+
+MAX_ROUNDS = 8
+"""Refinement rounds before :func:`refined_pcg` hands over to PCG in the working precision."""
+
+
+def refined_pcg(op, precond, op_lo, precond_lo, rhs, y0, *, tol: float, max_iter: int,
+                guard_guess: bool = False):
+    """:func:`pcg` to ``tol`` in ``rhs``'s precision (float64), with the CG iterations in float32.
+
+    Iterative refinement (defect correction): each round computes the residual r = b − Â y and
+    its P-norm in float64, solves Ã d = r by PCG in float32 (``op_lo``, ``precond_lo``: Â and
+    P⁻¹ with their stored blocks rounded to float32) to ``INNER_TOL``, and adds d to y in
+    float64. The new residual is r − Â d = (r − Ã d) + (Ã − Â) d, so a round shrinks it by
+    about max(INNER_TOL, ε₃₂·κ(Â)) (ε₃₂ = 6e-8). The stopping test is :func:`pcg`'s,
+    rᵀP⁻¹r ≤ tol²·δ₀ in float64, so the solution meets ``tol`` as a float64 PCG's does; the
+    last round asks only for what is left (with a factor 2 in hand). If the rounds stall
+    (ε₃₂·κ ≳ 1), ``MAX_ROUNDS`` pass or they use up half of ``max_iter``, float64 PCG
+    finishes from the last iterate with the rest, so the result is never less accurate,
+    only slower. Why: CG on hanging66 is bound by memory
+    traffic; its banded product takes 0.046 ms in float32 against 0.082 ms in float64, and the
+    coarse correction's triangular solves and the vector updates gain likewise
+    (benchmarks/RESULTS.md, "2026-12-16 (sixth session)"). Returns ``(y, CGInfo)``, whose
+    iterations count both precisions'.
+    """
+    lo = jnp.float32
+    scale = jnp.max(jnp.abs(rhs))
+    safe = jnp.where(scale > 0, scale, 1.0)
+    b = rhs / safe
+    delta0 = jnp.sum(b * precond(b))
+    y = y0 / safe
+    r = b - op(y)
+    delta = jnp.sum(r * precond(r))
+    if guard_guess:
+        better = delta < delta0   # False for NaN
+        y = jnp.where(better, y, 0.0)
+        r = jnp.where(better, r, b)
+        delta = jnp.where(better, delta, delta0)
+    target = tol**2 * delta0
+    lo_budget = max_iter // 2   # float32 iterations at most, so that float64 can still finish
+
+    def cond(st):
+        _, _, delta, it, k = st
+        return (delta > target) & (it < lo_budget) & (k < MAX_ROUNDS)
+
+    def body(st):
+        y, r, delta, it, k = st
+        r_scale = jnp.max(jnp.abs(r))
+        r_scale = jnp.where(r_scale > 0, r_scale, 1.0)
+        # The reduction still needed, ‖r‖/‖r_target‖ in the P-norm, with a factor 2 in hand.
+        left = 0.5 * jnp.sqrt(target / jnp.where(delta > 0, delta, 1.0))
+        d, info = pcg(op_lo, (r / r_scale).astype(lo), precond_lo, jnp.zeros(r.shape, lo),
+                      tol=jnp.maximum(INNER_TOL, left).astype(lo), max_iter=lo_budget - it)
+        y_new = y + d.astype(y.dtype) * r_scale
+        r_new = b - op(y_new)
+        delta_new = jnp.sum(r_new * precond(r_new))
+        # A round that did not shrink the residual (stalled, or NaN) is undone, and ends
+        # the refinement.
+        gained = delta_new < delta
+        return (jnp.where(gained, y_new, y), jnp.where(gained, r_new, r),
+                jnp.where(gained, delta_new, delta), it + info.iterations,
+                jnp.where(gained, k + 1, MAX_ROUNDS))
+
+    zero = jnp.zeros((), jnp.int32)
+    y, _, delta, it, _ = lax.while_loop(cond, body, (y, r, delta, zero, zero))
+
+    def finish(y):
+        # b's largest entry is 1, so pcg's δ₀ is this δ₀ and its residual is relative to it.
+        y, info = pcg(op, b, precond, y, tol=tol, max_iter=max_iter - it)
+        return y, info.iterations, info.residual
+
+    def done(y):
+        return y, zero, jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0))
+
+    y, more, rel = lax.cond(delta > target, finish, done, y)
+    return _unscale(y, rel, delta0, safe, it + more, tol)
 
 
 def _filter_rhs(S9, y, at=None):
@@ -175,8 +265,15 @@ def filtered_blocks_at(cols, offsets, blocks, S, at):
     return blocks.at[kk, :, :, ii].set(jnp.moveaxis(val, -1, 0))
 
 
-def _operators(pattern, blocks, B, S9, pre):
+def _operators(pattern, blocks, B, S9, pre, dtype=None):
+    """The products of a solve: A, the filter S, Â and P⁻¹. With ``dtype``, Â and P⁻¹ use
+    S, Â's blocks, the block-Jacobi inverses and the coarse factor rounded to it (the
+    inner solves of :func:`refined_pcg`)."""
     cols, offsets, diag_k = pattern
+    if dtype is not None:
+        P9, coarse, factor, ok, at = pre
+        B, S9 = B.astype(dtype), S9.astype(dtype)
+        pre = (P9.astype(dtype), coarse, None if factor is None else factor.astype(dtype), ok, at)
     A = lambda y: matvec_cols(cols, offsets, blocks, y)
     filt = lambda y: vec3.matvec(S9, y)
     op = lambda y: matvec_cols(cols, offsets, B, y)
@@ -191,7 +288,7 @@ def _operators(pattern, blocks, B, S9, pre):
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args,
            carry):
-    tol, max_iter, method, _ = options
+    tol, max_iter, method, _, _ = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
     rhs = _filter_rhs(S9, b - A(z), pre[4])
     if method == "dense":
@@ -208,8 +305,11 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     dv, info, carry = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
-    _, max_iter, method, derivative_tol = options
+    _, max_iter, method, derivative_tol, precision = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
+    mixed = method == "mpcg" and precision == "mixed" and jnp.dtype(B.dtype) == jnp.float64
+    if mixed:
+        _, _, op_lo, precond_lo = _operators((cols, offsets, diag_k), blocks, B, S9, pre, jnp.float32)
     if product_fn is None:
         dA_dv = matvec_cols(cols, offsets, d_blocks, dv)
     else:
@@ -221,8 +321,12 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     def run(o, r, start):
         if method == "dense":
             return _dense_solve(o, r)[0]
-        y, d_info = pcg(o, r, precond, start, tol=derivative_tol, max_iter=max_iter,
-                        guard_guess=True)
+        if mixed:
+            y, d_info = refined_pcg(o, precond, op_lo, precond_lo, r, start, tol=derivative_tol,
+                                    max_iter=max_iter, guard_guess=True)
+        else:
+            y, d_info = pcg(o, r, precond, start, tol=derivative_tol, max_iter=max_iter,
+                            guard_guess=True)
         return jnp.where(d_info.converged, y, jnp.nan)
 
     # Warm-started cotangent solves. The carry is a (2, 3, n) zero threaded from each step's
@@ -262,7 +366,7 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                    derivative_tol: float | None = None, max_iter: int = 1500,
                    method: str = "mpcg", product=None, coarse: CoarseSpace | None = None,
-                   filtered_at=None, derivative_carry=None):
+                   filtered_at=None, derivative_carry=None, derivative_precision: str = "double"):
     """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
 
     Args:
@@ -288,12 +392,18 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         derivative_carry: optional ``(2, 3, n)`` zeros that warm-start the cotangent solves
             of reverse mode across a chain of solves: pass each solve the carry the previous
             one returned (see ``_solve_jvp``). ``None``: every derivative solve starts from 0.
+        derivative_precision: ``"double"``: the derivative solves' PCG runs in the working
+            precision; ``"mixed"``: in float64, their CG iterations run in float32 inside
+            float64 iterative refinement (:func:`refined_pcg`), to the same tolerance.
 
     Returns:
         ``(Δv (n, 3), CGInfo)``, and the next ``derivative_carry`` when one was given.
     """
     if method not in ("mpcg", "dense"):
         raise ValueError(f"solver method must be 'mpcg' or 'dense', got {method!r}")
+    if derivative_precision not in DERIVATIVE_PRECISIONS:
+        raise ValueError(f"filtered_solve: derivative_precision must be one of {DERIVATIVE_PRECISIONS}, "
+                         f"got {derivative_precision!r}")
     S = lax.stop_gradient(S)
     n = b.shape[0]
     eye = jnp.eye(3, dtype=b.dtype)
@@ -323,7 +433,8 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     if derivative_carry is not None and derivative_carry.shape != (2, 3, n):
         raise ValueError(f"filtered_solve: derivative_carry must have shape (2, 3, {n}), "
                          f"got {derivative_carry.shape}")
-    dv, info, carry = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol), product_fn,
+    dv, info, carry = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol, derivative_precision),
+                             product_fn,
                              structure.cols, structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T,
                              product_args, derivative_carry)
     if derivative_carry is None:

@@ -16,7 +16,7 @@ from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, sti
                      vertex_masses)
 from .integrators import INTEGRATORS, U_IS_C_TIMES_V, coefficients
 from .model import ClothModel, Control, State
-from .mpcg import filtered_solve
+from .mpcg import DERIVATIVE_PRECISIONS, filtered_solve
 from . import layout as lay
 from .sparse import assemble, matvec_cols
 from .stretch_shear import stretch_magnitudes
@@ -63,6 +63,14 @@ class SolverConfig:
         right-hand side's (hanging66's 100-step gradient: 81 instead of 117 iterations per
         cotangent solve, 12 % less time). Each solve still runs to ``derivative_cg_tol``;
         only its iteration count changes. Tangent solves (forward mode) always start from 0.
+    derivative_precision: ``"mixed"`` (default) or ``"double"``. In float64, ``"mixed"`` runs
+        the CG iterations of the tangent and cotangent solves in float32 inside float64
+        iterative refinement (:func:`clothjax.mpcg.refined_pcg`): the residuals and the
+        stopping test stay float64, so each solve still meets ``derivative_cg_tol``, and a
+        refinement that stalls (a system too ill-conditioned for float32) is finished in
+        float64. On hanging66's 100-step gradient it took 6.8 instead of 7.7 s
+        (benchmarks/RESULTS.md). ``"double"``: the whole solve in the working precision. The
+        forward solves are float64 either way; in float32 this option does nothing.
     preconditioner: ``"two_level"`` (default: block Jacobi plus a coarse correction on vertex
         aggregates, :mod:`clothjax.coarse`, where the model has a coarse space; by default
         meshes of fewer than 2,000 vertices have none, see ``make_model``) or
@@ -84,6 +92,7 @@ class SolverConfig:
     derivative_cg_tol: float = 1e-6
     preconditioner: str = "two_level"
     derivative_warm_start: bool = True
+    derivative_precision: str = "mixed"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -103,6 +112,9 @@ class SolverConfig:
         if not isinstance(self.derivative_warm_start, bool):
             raise ValueError("SolverConfig.derivative_warm_start must be True or False, "
                              f"got {self.derivative_warm_start!r}")
+        if self.derivative_precision not in DERIVATIVE_PRECISIONS:
+            raise ValueError(f"SolverConfig.derivative_precision must be one of {DERIVATIVE_PRECISIONS}, "
+                             f"got {self.derivative_precision!r}")
         if self.preconditioner not in PRECONDITIONERS:
             raise ValueError(f"SolverConfig.preconditioner must be one of {PRECONDITIONERS}, "
                              f"got {self.preconditioner!r}")
@@ -246,7 +258,7 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
         # the handles.
         filtered_at=None if model.colliders else jnp.concatenate(
             [model.constrained, control.vertices.astype(model.constrained.dtype)]),
-        derivative_carry=derivative_carry)
+        derivative_carry=derivative_carry, derivative_precision=cfg.derivative_precision)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:

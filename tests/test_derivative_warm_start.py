@@ -22,7 +22,10 @@ P0 = cj.ClothParams()
 # Converged forward solves too: at the default cg_tol 0.01, a different compiled program
 # (forward mode, a recomputed chunk) can move where a forward solve stops, and with it the
 # derivatives (benchmarks/RESULTS.md).
-WARM = cj.SolverConfig(jacobian="projected", cg_tol=1e-10, derivative_cg_tol=1e-11)
+# Double-precision derivative solves, so that each is one pcg call whose iterations the test
+# can count (mixed-precision ones are tests/test_refined_pcg.py's).
+WARM = cj.SolverConfig(jacobian="projected", cg_tol=1e-10, derivative_cg_tol=1e-11,
+                       derivative_precision="double")
 COLD = dataclasses.replace(WARM, derivative_warm_start=False)
 
 
