@@ -3,16 +3,15 @@ CG inside float64 iterative refinement (``clothjax.mpcg.refined_pcg``) meets the
 tolerance, finishes in float64 where float32 cannot help, and gives the derivatives of
 float64 solves in both modes."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import clothjax as cj
-from clothjax.mpcg import pcg, refined_pcg
-from clothjax.params import PARAM_FIELDS
+from clothjax.mpcg import filtered_solve, pcg, refined_pcg
+
+from .test_solver import _constraints, _system
 
 
 def _spd(eigenvalues, seed=0):
@@ -88,37 +87,34 @@ def test_a_nan_right_hand_side_is_not_converged_and_a_zero_one_is():
     assert bool(info.converged) and float(info.residual) == 0.0
 
 
-_MESH = cj.grid_mesh(8, 8, 0.3, 0.3)
-_uv = np.asarray(_MESH.uv)
-_top = np.flatnonzero(np.isclose(_uv[:, 1], _uv[:, 1].max()))
-# A coarse space, so the float32 copy of the coarse factor is exercised too.
-MODEL = cj.make_model(_MESH, pins=[_top[0], _top[-1]], coarse_aggregates=4)
-P0 = cj.ClothParams()
-DOUBLE = cj.SolverConfig(jacobian="projected", cg_tol=1e-10, derivative_cg_tol=1e-11,
-                         derivative_precision="double")
-MIXED = dataclasses.replace(DOUBLE, derivative_precision="mixed")
+def test_mixed_precision_derivative_solves_equal_double_precision_ones():
+    # A constrained system with a coarse space (its factor is rounded to float32 too);
+    # derivatives with respect to b and A's blocks (dA·Δv).
+    # The rollouts of tests/test_gradients.py and tests/test_physics.py run mixed by default.
+    model, blocks, b = _system(nx=4, coarse_aggregates=4)
+    assert model.coarse is not None
+    S, z = (jnp.asarray(a) for a in _constraints(model.n_vertices, None))
+    c = jnp.asarray(np.random.default_rng(4).standard_normal(b.shape))
 
+    def loss(bb, blk, precision):
+        dv, _ = filtered_solve(model.structure, blk, bb, S, z, tol=1e-12, derivative_tol=1e-12,
+                               max_iter=500, coarse=model.coarse, derivative_precision=precision)
+        return jnp.sum(dv * c)
 
-def _loss(params, solver):
-    # 2 % stretched, off the projected Jacobian's kink at C = 0 (tests/test_gradients.py), so
-    # that reverse and forward mode differentiate the same smooth branch.
-    x0 = jnp.asarray(_MESH.x_rest) * jnp.array([1.02, 1.02, 1.0])
-    out = cj.simulate(MODEL, params, cj.initial_state(MODEL, x=x0), dt=5e-3, n_frames=4, substeps=5,
-                      solver=solver)
-    return jnp.mean(out.x[:, :, 2] ** 2) + 1e-2 * jnp.mean(out.v[-1] ** 2)
-
-
-def test_mixed_precision_derivatives_equal_double_precision_ones():
-    assert MODEL.coarse is not None
-    g_mixed, g_double = (jax.grad(_loss)(P0, s) for s in (MIXED, DOUBLE))
-    for name in PARAM_FIELDS:
-        a, b = float(getattr(g_mixed, name)), float(getattr(g_double, name))
-        assert np.isfinite(a) and abs(a - b) <= 1e-7 * max(abs(b), 1e-12), (name, a, b)
-    # Forward mode's mixed tangent solves: the JVP equals ⟨∇L, direction⟩ of double ones.
-    direction = jax.tree_util.tree_map(lambda a: 0.1 * a, P0)
-    t_mixed = float(jax.jvp(lambda p: _loss(p, MIXED), (P0,), (direction,))[1])
-    dot = sum(float(getattr(g_double, k)) * float(getattr(direction, k)) for k in PARAM_FIELDS)
-    assert abs(dot - t_mixed) <= 1e-7 * abs(dot), (dot, t_mixed)
+    args = (jnp.asarray(b), blocks)
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+    g = {p: grad(*args, p) for p in ("mixed", "double")}
+    # Not the same computation (float32 rounding shows in the last digits) ...
+    assert not np.array_equal(np.asarray(g["mixed"][0]), np.asarray(g["double"][0]))
+    # ... but the same derivatives.
+    for a, d in zip(g["mixed"], g["double"]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(d), rtol=1e-8, atol=1e-10 * np.abs(np.asarray(d)).max())
+    tangents = (c, 1e-2 * blocks)
+    jvp = jax.jit(lambda p: jax.jvp(lambda bb, blk: loss(bb, blk, p), args, tangents)[1], static_argnums=0)
+    t = {p: jvp(p) for p in ("mixed", "double")}
+    np.testing.assert_allclose(float(t["mixed"]), float(t["double"]), rtol=1e-8)
+    with pytest.raises(ValueError, match="derivative_precision"):
+        loss(*args, "single")
 
 
 def test_derivative_precision_is_validated():
