@@ -5,6 +5,7 @@
                                    [--cpu-cores 1] [--derivative-cg-tol 1e-6] [--checkpoint-every 2]
                                    [--preconditioner two_level|block_jacobi] [--coarse-aggregates 81]
                                    [--derivative-warm-start 1|0] [--derivative-precision mixed|double]
+                                   [--checkpoint-solutions 1|0]
 
 Scene: 1 m × 1 m cloth, 66×66 patches (4,489 vertices, 8,712 triangles), flat in
 z = 0 with (u,v) = (x,y), pinned at (0,1,0) and (1,1,0); gravity (0,0,−9.81);
@@ -15,7 +16,9 @@ picks the implicit system's Jacobian (``SolverConfig.jacobian``; default exact).
 which is faster than 2 on the 2-vCPU development machine; ``0`` keeps them all).
 ``--derivative-cg-tol`` is ``SolverConfig.derivative_cg_tol`` for the grad and jacfwd parts
 (default: the SolverConfig default), and ``--checkpoint-every`` the loss rollout's
-``checkpoint_every`` in frames of 10 steps (default 2; ``0``: each step rematerialised, no chunks).
+``checkpoint_every`` in frames of 10 steps (default 2; ``0``: each step rematerialised, no chunks);
+``--checkpoint-solutions 0`` keeps only the chunks' states, not each step's Δv (``simulate``'s
+``checkpoint_solutions``; default 1).
 ``--preconditioner`` is ``SolverConfig.preconditioner`` and ``--coarse-aggregates`` the model's
 ``coarse_aggregates`` (:mod:`clothjax.coarse`), for every part (defaults: the library's; the
 vmap part's 16² cloth then gets no coarse space, hanging66 81). ``--derivative-warm-start 0``
@@ -89,7 +92,7 @@ def part_forward(steps, repeats, solver, coarse_aggregates):
             "coarse_aggregates": _n_aggregates(model)}
 
 
-def _loss_fn(cj, model, steps, solver, checkpoint_every):
+def _loss_fn(cj, model, steps, solver, checkpoint_every, checkpoint_solutions=True):
     import jax.numpy as jnp
 
     s0 = cj.initial_state(model)
@@ -97,19 +100,20 @@ def _loss_fn(cj, model, steps, solver, checkpoint_every):
 
     def loss(params):
         out = cj.simulate(model, params, s0, dt=5e-3, n_frames=steps // 10, substeps=10,
-                          checkpoint_every=checkpoint_every or None, solver=cfg)
+                          checkpoint_every=checkpoint_every or None,
+                          checkpoint_solutions=checkpoint_solutions, solver=cfg)
         return jnp.mean(out.x[:, :, 2] ** 2)
 
     return loss
 
 
-def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every):
+def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every, checkpoint_solutions):
     import jax
 
     from clothjax.params import PARAM_FIELDS
 
     cj, mesh, model = _scene(coarse_aggregates=coarse_aggregates)
-    loss = _loss_fn(cj, model, steps, solver, checkpoint_every)
+    loss = _loss_fn(cj, model, steps, solver, checkpoint_every, checkpoint_solutions)
     params = cj.ClothParams()
     fwd = jax.jit(loss)
     der = jax.jit(jax.grad(loss) if mode == "grad" else jax.jacfwd(loss))
@@ -128,6 +132,7 @@ def part_grad(steps, repeats, mode, solver, coarse_aggregates, checkpoint_every)
             "ratio": float(np.median(np.asarray(tg) / np.asarray(tf))),
             "all_finite": bool(np.all(np.isfinite(list(gradient.values())))), "steps": steps,
             "derivative_cg_tol": solver["derivative_cg_tol"], "checkpoint_every": checkpoint_every,
+            "checkpoint_solutions": checkpoint_solutions,
             "derivative_warm_start": solver["derivative_warm_start"],
             "derivative_precision": solver["derivative_precision"],
             "coarse_aggregates": _n_aggregates(model),
@@ -160,6 +165,7 @@ def _run_part(name, args):
            "--steps", str(args.steps), "--grad-steps", str(args.grad_steps), "--jacobian", args.jacobian,
            "--cpu-cores", str(args.cpu_cores), "--derivative-cg-tol", str(args.derivative_cg_tol),
            "--checkpoint-every", str(args.checkpoint_every), "--preconditioner", args.preconditioner,
+           "--checkpoint-solutions", str(args.checkpoint_solutions),
            "--derivative-warm-start", str(args.derivative_warm_start),
            "--derivative-precision", args.derivative_precision,
            *([] if args.coarse_aggregates is None else ["--coarse-aggregates", str(args.coarse_aggregates)])]
@@ -184,6 +190,7 @@ def main(argv=None):
     ap.add_argument("--preconditioner", choices=["two_level", "block_jacobi"], default=None)
     ap.add_argument("--coarse-aggregates", type=int, default=None)
     ap.add_argument("--derivative-warm-start", type=int, choices=[0, 1], default=1)
+    ap.add_argument("--checkpoint-solutions", type=int, choices=[0, 1], default=1)
     ap.add_argument("--derivative-precision", choices=["mixed", "double"], default=None)
     args = ap.parse_args(argv)
     from clothjax.step import SolverConfig
@@ -215,7 +222,7 @@ def main(argv=None):
             out = part_vmap(args.repeats, solver, args.coarse_aggregates)
         else:
             out = part_grad(args.grad_steps, args.repeats, args.part, solver, args.coarse_aggregates,
-                            args.checkpoint_every)
+                            args.checkpoint_every, bool(args.checkpoint_solutions))
         out["jacobian"] = args.jacobian
         out["preconditioner"] = args.preconditioner
         out["cpu_cores"] = len(cores)

@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Float, Int
 
 from .forces import FORCE_TERMS, force_terms_finite
@@ -63,6 +64,10 @@ class _Carry(eqx.Module):
     derivative_carry: Float[Array, "2 3 n_vert"] | None = None
 
 
+STEP_OK_NAME = "rollout_step_ok"
+"""Name of each step's "accepted" flag, which chunked checkpointing keeps with its Δv."""
+
+
 def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
     new, stats, d_carry = step_carrying(model, params, carry.state, control, dt, cfg,
                                         carry.derivative_carry)
@@ -71,7 +76,8 @@ def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
     solved = stats.cg_residual <= 1.0
     forces_ok = stats.forces_finite
     # new.v = v + Δv (v finite), so a non-finite solve shows in new.v.
-    ok = (jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v)) & forces_ok & solved)
+    ok = checkpoint_name(jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v)) & forces_ok & solved,
+                         STEP_OK_NAME)
     already = carry.failed_step >= 0
     # Which force term exploded is worked out once, after the rollout (_name_failed_term).
     term = jnp.where(forces_ok, FAILURE_TERMS.index("linear solve"), _FORCE_TERM_PENDING)
@@ -106,7 +112,8 @@ def _largest_divisor_at_most(n: int, k: int) -> int:
     return 1
 
 
-def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, checkpoint_every):
+def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, checkpoint_every,
+             checkpoint_solutions=True):
     # Each step is rematerialised in reverse mode, except its MPCG solution Δv, which is
     # saved: recomputing the step's residuals then costs element work, not another solve.
     one_step = jax.checkpoint(
@@ -127,13 +134,21 @@ def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, che
     if checkpoint_every is None:
         carry, out = jax.lax.scan(frame, carry, None, length=n_frames)
     else:
-        # Two-level checkpointing: only chunk-boundary carries are kept for reverse
-        # mode; each chunk is recomputed (its steps are themselves checkpointed).
+        # Two-level checkpointing: chunk-boundary carries are kept for reverse mode, and
+        # each chunk is recomputed (its steps are themselves checkpointed). With
+        # checkpoint_solutions, each step's Δv and accepted flag are kept too: the recompute
+        # then only re-adds x + h(v + Δv) and v + Δv, with no CG and no element code (the
+        # forces, Jacobians and solve are rematerialised by the step's own checkpoint). On
+        # hanging66's 100-step gradient: 5.4 instead of 6.8 s, and less peak memory
+        # (benchmarks/RESULTS.md, "2026-12-16 (sixth session)").
         chunk = _largest_divisor_at_most(n_frames, checkpoint_every)
+        policy = (jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME, STEP_OK_NAME)
+                  if checkpoint_solutions else None)
 
-        @jax.checkpoint
         def chunk_body(c, _):
             return jax.lax.scan(frame, c, None, length=chunk)
+
+        chunk_body = jax.checkpoint(chunk_body, policy=policy)
 
         carry, out = jax.lax.scan(chunk_body, carry, None, length=n_frames // chunk)
         out = jax.tree_util.tree_map(lambda a: a.reshape((n_frames,) + a.shape[2:]), out)
@@ -149,7 +164,8 @@ _rollout_jit = eqx.filter_jit(_rollout)
 
 def simulate(model: ClothModel, params: ClothParams, state0: State, control: Control | None = None,
              *, dt, n_frames: int, substeps: int = 1, solver: SolverConfig = SolverConfig(),
-             checkpoint_every: int | None = None, throw: bool = True) -> Rollout:
+             checkpoint_every: int | None = None, checkpoint_solutions: bool = True,
+             throw: bool = True) -> Rollout:
     """Roll the cloth forward with fixed steps of ``dt`` seconds.
 
     Args:
@@ -164,8 +180,13 @@ def simulate(model: ClothModel, params: ClothParams, state0: State, control: Con
         solver: :class:`~clothjax.step.SolverConfig`.
         checkpoint_every: for reverse mode over long rollouts, keep only every
             ``checkpoint_every``-th frame's state and recompute the rest (memory
-            O(n_frames/checkpoint_every + checkpoint_every·substeps) states). Each
-            step is always rematerialised in reverse mode.
+            O(n_frames/checkpoint_every + checkpoint_every·substeps) states, plus each
+            step's Δv under ``checkpoint_solutions``). Each step is always rematerialised
+            in reverse mode, without re-running its CG. ``None``: every step's state is kept.
+        checkpoint_solutions: with ``checkpoint_every``, also keep every step's MPCG solution
+            Δv (3·n_vertices floats per step, a sixth of a state), so that recomputing a
+            chunk runs neither CG nor element code. ``False``: memory is the chunk states
+            alone, and reverse mode runs every step once more.
         throw: raise :class:`~clothjax.results.SimulationError` on NaN/Inf (naming the
             step and force term); with ``throw=False`` inspect ``Rollout.result``.
 
@@ -178,6 +199,8 @@ def simulate(model: ClothModel, params: ClothParams, state0: State, control: Con
         raise ValueError(f"simulate: substeps must be a positive integer, got {substeps!r}")
     if checkpoint_every is not None and (int(checkpoint_every) != checkpoint_every or checkpoint_every < 1):
         raise ValueError(f"simulate: checkpoint_every must be a positive integer or None, got {checkpoint_every!r}")
+    if not isinstance(checkpoint_solutions, bool):
+        raise ValueError(f"simulate: checkpoint_solutions must be True or False, got {checkpoint_solutions!r}")
     if not isinstance(solver, SolverConfig):
         raise ValueError("simulate: solver must be a clothjax.SolverConfig")
     if not isinstance(dt, jax.core.Tracer):
@@ -191,7 +214,8 @@ def simulate(model: ClothModel, params: ClothParams, state0: State, control: Con
     dt = jnp.asarray(dt, dtype=state0.x.dtype)
     out = _rollout_jit(model, params, state0, control, dt, n_frames=int(n_frames),
                        substeps=int(substeps), cfg=solver,
-                       checkpoint_every=None if checkpoint_every is None else int(checkpoint_every))
+                       checkpoint_every=None if checkpoint_every is None else int(checkpoint_every),
+                       checkpoint_solutions=checkpoint_solutions)
     if throw:
         out = _raise_on_failure(out)
     return out

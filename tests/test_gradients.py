@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.ad_checkpoint import print_saved_residuals
 
 import clothjax as cj
 from clothjax.params import PARAM_FIELDS
@@ -62,18 +63,32 @@ def test_initial_state_gradient_matches_directional_difference():
     np.testing.assert_allclose(float(jv), float(fd), rtol=1e-5)
 
 
-def test_checkpointed_rollout_gives_the_same_gradient():
+def test_checkpointed_rollout_gives_the_same_gradient_and_keeps_the_solutions(capsys):
     x0 = jnp.asarray(MESH.x_rest)
 
-    def loss_ck(params):
+    def loss_ck(params, **checkpointing):
         out = cj.simulate(MODEL, params, cj.initial_state(MODEL, x=x0), dt=5e-3, n_frames=4,
-                          substeps=5, solver=SOLVER, checkpoint_every=2)
+                          substeps=5, solver=SOLVER, checkpoint_every=2, **checkpointing)
         return jnp.sum((out.x - TARGET) ** 2) + jnp.sum(out.v[-1] ** 2)
 
     g1 = jax.grad(lambda p: loss(p, x0))(P0)
     g2 = jax.grad(loss_ck)(P0)
+    g3 = jax.grad(lambda p: loss_ck(p, checkpoint_solutions=False))(P0)
     for name in PARAM_FIELDS:
         np.testing.assert_allclose(float(getattr(g2, name)), float(getattr(g1, name)), rtol=1e-10)
+        np.testing.assert_allclose(float(getattr(g3, name)), float(getattr(g1, name)), rtol=1e-10)
+    # What reverse mode keeps: with checkpoint_solutions, every step's Δv (2 chunks × 2
+    # frames × 5 substeps of (3, n_vertices)) and accepted flag, so that recomputing a chunk
+    # runs no CG; without, only the chunks' states.
+    saved = {}
+    for keep in (True, False):
+        print_saved_residuals(lambda p: loss_ck(p, checkpoint_solutions=keep), P0)
+        saved[keep] = capsys.readouterr().out
+    n = MODEL.n_vertices
+    assert f"f64[2,2,5,3,{n}]" in saved[True] and "bool[2,2,5]" in saved[True]
+    assert f"f64[2,2,5,3,{n}]" not in saved[False] and "bool[2,2,5]" not in saved[False]
+    with pytest.raises(ValueError, match="checkpoint_solutions"):
+        cj.simulate(MODEL, P0, cj.initial_state(MODEL), dt=5e-3, n_frames=1, checkpoint_solutions=1)
 
 
 # A 5×5 cloth hanging from its top corners at the forward's default MPCG tolerance (0.01).
