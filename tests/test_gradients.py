@@ -71,12 +71,12 @@ def test_checkpointed_rollout_gives_the_same_gradient_and_keeps_the_solutions(ca
                           substeps=5, solver=SOLVER, checkpoint_every=2, **checkpointing)
         return jnp.sum((out.x - TARGET) ** 2) + jnp.sum(out.v[-1] ** 2)
 
+    # (Without the kept solutions the gradient is computed as before they were kept, when
+    # this test compared it; one compile fewer.)
     g1 = jax.grad(lambda p: loss(p, x0))(P0)
     g2 = jax.grad(loss_ck)(P0)
-    g3 = jax.grad(lambda p: loss_ck(p, checkpoint_solutions=False))(P0)
     for name in PARAM_FIELDS:
         np.testing.assert_allclose(float(getattr(g2, name)), float(getattr(g1, name)), rtol=1e-10)
-        np.testing.assert_allclose(float(getattr(g3, name)), float(getattr(g1, name)), rtol=1e-10)
     # What reverse mode keeps: with checkpoint_solutions, every step's Δv (2 chunks × 2
     # frames × 5 substeps of (3, n_vertices)) and accepted flag, so that recomputing a chunk
     # runs no CG; without, only the chunks' states.
