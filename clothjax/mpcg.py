@@ -86,21 +86,7 @@ def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int, guard_guess: bool = 
     ``guard_guess``: start from 0 instead where ``y0``'s residual is no smaller than the
     right-hand side's (rᵀP⁻¹r ≥ δ₀) or not finite; costs nothing, as δ₀ is P⁻¹rhs's.
     """
-    scale = jnp.max(jnp.abs(rhs))
-    safe = jnp.where(scale > 0, scale, 1.0)
-    b = rhs / safe
-    pb = precond(b)
-    delta0 = jnp.sum(b * pb)
-    y = y0 / safe
-    r = b - op(y)
-    c = precond(r)
-    delta = jnp.sum(r * c)
-    if guard_guess:
-        better = delta < delta0   # False for NaN
-        y = jnp.where(better, y, 0.0)
-        r = jnp.where(better, r, b)
-        c = jnp.where(better, c, pb)
-        delta = jnp.where(better, delta, delta0)
+    b, safe, delta0, y, r, c, delta = _start(op, rhs, precond, y0, guard_guess)
 
     def cond(st):
         _, _, _, delta, it = st
@@ -119,8 +105,34 @@ def pcg(op, rhs, precond, y0, *, tol: float, max_iter: int, guard_guess: bool = 
         return y, r, s + beta * c, delta_new, it + 1
 
     y, r, _, delta, it = lax.while_loop(cond, body, (y, r, c, delta, jnp.zeros((), jnp.int32)))
-    rel = jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0))
-    return _unscale(y, rel, delta0, safe, it, tol)
+    return _unscale(y, _relative(delta, delta0), delta0, safe, it, tol)
+
+
+def _start(op, rhs, precond, y0, guard_guess):
+    """PCG's start: the right-hand side scaled by its largest entry (so that tiny tangents or
+    cotangents cannot underflow δ₀), δ₀, and the scaled guess with its residual r, P⁻¹r and
+    rᵀP⁻¹r. ``guard_guess``: start from 0 instead where the guess is no better than 0."""
+    scale = jnp.max(jnp.abs(rhs))
+    safe = jnp.where(scale > 0, scale, 1.0)
+    b = rhs / safe
+    pb = precond(b)
+    delta0 = jnp.sum(b * pb)
+    y = y0 / safe
+    r = b - op(y)
+    c = precond(r)
+    delta = jnp.sum(r * c)
+    if guard_guess:
+        better = delta < delta0   # False for NaN
+        y = jnp.where(better, y, 0.0)
+        r = jnp.where(better, r, b)
+        c = jnp.where(better, c, pb)
+        delta = jnp.where(better, delta, delta0)
+    return b, safe, delta0, y, r, c, delta
+
+
+def _relative(delta, delta0):
+    """The relative residual √(rᵀP⁻¹r / δ₀)."""
+    return jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0))
 
 
 def _unscale(y, rel, delta0, safe, iterations, tol):
@@ -158,18 +170,7 @@ def refined_pcg(op, precond, op_lo, precond_lo, rhs, y0, *, tol: float, max_iter
     iterations count both precisions'.
     """
     lo = jnp.float32
-    scale = jnp.max(jnp.abs(rhs))
-    safe = jnp.where(scale > 0, scale, 1.0)
-    b = rhs / safe
-    delta0 = jnp.sum(b * precond(b))
-    y = y0 / safe
-    r = b - op(y)
-    delta = jnp.sum(r * precond(r))
-    if guard_guess:
-        better = delta < delta0   # False for NaN
-        y = jnp.where(better, y, 0.0)
-        r = jnp.where(better, r, b)
-        delta = jnp.where(better, delta, delta0)
+    b, safe, delta0, y, r, _, delta = _start(op, rhs, precond, y0, guard_guess)
     target = tol**2 * delta0
     lo_budget = max_iter // 2   # float32 iterations at most, so that float64 can still finish
 
@@ -204,7 +205,7 @@ def refined_pcg(op, precond, op_lo, precond_lo, rhs, y0, *, tol: float, max_iter
         return y, info.iterations, info.residual
 
     def done(y):
-        return y, zero, jnp.sqrt(jnp.abs(delta) / jnp.where(delta0 > 0, delta0, 1.0))
+        return y, zero, _relative(delta, delta0)
 
     y, more, rel = lax.cond(delta > target, finish, done, y)
     return _unscale(y, rel, delta0, safe, it + more, tol)
