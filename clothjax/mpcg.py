@@ -288,10 +288,10 @@ def _operators(pattern, blocks, B, S9, pre, dtype=None):
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args,
-           carry):
+           carry, shift):
     tol, max_iter, method, _, _ = options
     A, filt, op, precond = _operators((cols, offsets, diag_k), blocks, B, S9, pre)
-    rhs = _filter_rhs(S9, b - A(z), pre[4])
+    rhs = _filter_rhs(S9, b - A(z if shift is None else z + shift), pre[4])
     if method == "dense":
         y, info = _dense_solve(op, rhs)
     else:
@@ -301,8 +301,8 @@ def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre,
 
 @_solve.defjvp
 def _solve_jvp(offsets, options, product_fn, primals, tangents):
-    cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args, carry = primals
-    _, _, d_blocks, _, db, dz, _, _, _, d_product_args, d_carry = tangents
+    cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args, carry, shift = primals
+    _, _, d_blocks, _, db, dz, _, _, _, d_product_args, d_carry, d_shift = tangents
     dv, info, carry = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
@@ -311,13 +311,16 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     mixed = method == "mpcg" and precision == "mixed" and jnp.dtype(B.dtype) == jnp.float64
     if mixed:
         _, _, op_lo, precond_lo = _operators((cols, offsets, diag_k), blocks, B, S9, pre, jnp.float32)
+    # A Δv = b − A s differentiates to A dΔv = db − A ds − dA (Δv + s): one product of dA
+    # for both terms (with the shift s formed outside the solve, b − A s would need its own).
+    u, du = (dv, dz) if shift is None else (dv + shift, dz + d_shift)
     if product_fn is None:
-        dA_dv = matvec_cols(cols, offsets, d_blocks, dv)
+        dA_dv = matvec_cols(cols, offsets, d_blocks, u)
     else:
         # dA·Δv from the matrix-free product's own tangent: cheaper than the tangent of the
         # assembled blocks, and its transpose never touches the block assembly.
-        dA_dv = jax.jvp(lambda a: product_fn(a, dv.T).T, (product_args,), (d_product_args,))[1]
-    t_rhs = _filter_rhs(S9, db - A(dz) - dA_dv, pre[4])
+        dA_dv = jax.jvp(lambda a: product_fn(a, u.T).T, (product_args,), (d_product_args,))[1]
+    t_rhs = _filter_rhs(S9, db - A(du) - dA_dv, pre[4])
 
     def run(o, r, start):
         if method == "dense":
@@ -367,8 +370,9 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                    derivative_tol: float | None = None, max_iter: int = 1500,
                    method: str = "mpcg", product=None, coarse: CoarseSpace | None = None,
-                   filtered_at=None, derivative_carry=None, derivative_precision: str = "double"):
-    """Solve A Δv = b with the constraints (I − S)Δv = z, differentiably.
+                   filtered_at=None, derivative_carry=None, derivative_precision: str = "double",
+                   shift=None):
+    """Solve A Δv = b − A s with the constraints (I − S)Δv = z, differentiably.
 
     Args:
         structure, blocks: A in :mod:`clothjax.sparse` storage.
@@ -396,6 +400,10 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
         derivative_precision: ``"double"``: the derivative solves' PCG runs in the working
             precision; ``"mixed"``: in float64, their CG iterations run in float32 inside
             float64 iterative refinement (:func:`refined_pcg`), to the same tolerance.
+        shift: optional ``(n, 3)`` s of the right-hand side b − A s (``None``: s = 0). Its
+            derivative, −dA·s − A·ds, joins the solve's own −dA·Δv as one product
+            −dA·(Δv + s): with ``product``, one matrix-free tangent (and, in reverse mode, one
+            transposed one) per solve instead of two.
 
     Returns:
         ``(Δv (n, 3), CGInfo)``, and the next ``derivative_carry`` when one was given.
@@ -437,7 +445,7 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     dv, info, carry = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol, derivative_precision),
                              product_fn,
                              structure.cols, structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T,
-                             product_args, derivative_carry)
+                             product_args, derivative_carry, None if shift is None else shift.T)
     if derivative_carry is None:
         return dv.T.reshape(n, 3), info
     return dv.T.reshape(n, 3), info, carry

@@ -238,14 +238,15 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
         # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
         # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one
         # block product instead of the O(m)-per-element product (~10 % of a forward step).
-        # Built as component rows (3, n), the solve's layout: the block product's output is
-        # then never transposed (a transposed product kernel cost ~0.7 ms per hanging66 step).
+        # The solve takes the −A (w v) part as its shift (filtered_solve), so that its
+        # derivatives need one product of dA, for Δv + w v, not one for each.
         w = lin.gamma * lin.c / b
-        rhs = (m[:, None] * lin.m_term + lin.gamma * terms.f + w * (m[:, None] * v - a * terms.f_damp)).T
-        rhs = (rhs - w * A_rows(v.T)).T
+        rhs = m[:, None] * lin.m_term + lin.gamma * terms.f + w * (m[:, None] * v - a * terms.f_damp)
+        shift = w * v
     else:
         Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
         rhs = m[:, None] * lin.m_term + lin.gamma * (terms.f + Ku)
+        shift = None
 
     S, z, contact, normal, mu = _constraints(model, control, state, lin, h)
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
@@ -258,12 +259,15 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
         # the handles.
         filtered_at=None if model.colliders else jnp.concatenate(
             [model.constrained, control.vertices.astype(model.constrained.dtype)]),
-        derivative_carry=derivative_carry, derivative_precision=cfg.derivative_precision)
+        derivative_carry=derivative_carry, derivative_precision=cfg.derivative_precision,
+        shift=shift)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:
         # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s.
-        J_n = jnp.where(contact, jnp.sum((A_rows(dv.T).T - rhs) * normal, axis=1), 0.0)
+        # (the full right-hand side is rhs − A·shift)
+        u = dv if shift is None else dv + shift
+        J_n = jnp.where(contact, jnp.sum((A_rows(u.T).T - rhs) * normal, axis=1), 0.0)
         vn = jnp.sum(v_new * normal, axis=1, keepdims=True)
         vt = v_new - vn * normal
         vt_norm = jnp.sqrt(jnp.sum(vt * vt, axis=1) + 1e-30)
