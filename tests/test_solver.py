@@ -157,6 +157,38 @@ def test_derivative_solves_use_their_own_tolerance_and_flag_non_convergence():
         filtered_solve(model.structure, blocks, jnp.asarray(b), S, jnp.zeros((n, 3)), derivative_tol=0.0)
 
 
+def test_shift_solves_b_minus_A_s_with_its_derivatives():
+    # filtered_solve(b, shift=s) is A Δv = b − A s (step() passes the −A(w v) of the
+    # right-hand side this way); its derivatives, taken through one dA·(Δv + s), equal those
+    # of solving b − A s formed outside, in every argument and in both modes. (The projected
+    # Jacobian: the exact one is indefinite on this perturbed grid, where CG breaks down.)
+    model, blocks, b = _system(nx=4, coarse_aggregates=4, jacobian="projected")
+    n = model.n_vertices
+    S, z = (jnp.asarray(a) for a in _constraints(n, None))
+    rng = np.random.default_rng(5)
+    s, c = (jnp.asarray(rng.standard_normal((n, 3))) for _ in range(2))
+    st = model.structure
+    kw = dict(tol=1e-12, derivative_tol=1e-12, max_iter=500, coarse=model.coarse)
+
+    def shifted(bb, blk, ss):
+        return filtered_solve(st, blk, bb, S, z, shift=ss, **kw)[0]
+
+    def outside(bb, blk, ss):
+        return filtered_solve(st, blk, bb - sparse.matvec(st, blk, ss.T).T, S, z, **kw)[0]
+
+    args = (jnp.asarray(b), blocks, 0.01 * s)
+    np.testing.assert_allclose(np.asarray(shifted(*args)), np.asarray(outside(*args)),
+                               rtol=1e-9, atol=1e-12)
+    loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(f(*a) * c), argnums=(0, 1, 2)))
+    for g, ref in zip(loss(shifted)(*args), loss(outside)(*args)):
+        assert np.all(np.isfinite(np.asarray(g)))
+        np.testing.assert_allclose(np.asarray(g), np.asarray(ref), rtol=1e-7,
+                                   atol=1e-9 * np.abs(np.asarray(ref)).max())
+    tangents = (c, 1e-2 * blocks, s)
+    t = [jax.jvp(lambda *a: jnp.sum(f(*a) * c), args, tangents)[1] for f in (shifted, outside)]
+    np.testing.assert_allclose(float(t[0]), float(t[1]), rtol=1e-8)
+
+
 def test_zero_rhs_gives_zero_without_nan():
     model, blocks, b = _system()
     n = model.n_vertices
