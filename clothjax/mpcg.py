@@ -439,6 +439,9 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     else:
         factor, ok = coarse_factor(coarse, B, S9)
         pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok, at)
+    if shift is not None and shift.shape != b.shape:
+        raise ValueError(f"filtered_solve: shift must have the right-hand side's shape {b.shape}, "
+                         f"got {shift.shape}")
     if derivative_carry is not None and derivative_carry.shape != (2, 3, n):
         raise ValueError(f"filtered_solve: derivative_carry must have shape (2, 3, {n}), "
                          f"got {derivative_carry.shape}")

@@ -187,6 +187,8 @@ def test_shift_solves_b_minus_A_s_with_its_derivatives():
     tangents = (c, 1e-2 * blocks, s)
     t = [jax.jvp(lambda *a: jnp.sum(f(*a) * c), args, tangents)[1] for f in (shifted, outside)]
     np.testing.assert_allclose(float(t[0]), float(t[1]), rtol=1e-8)
+    with pytest.raises(ValueError, match="shift must have"):
+        shifted(args[0], blocks, s[:-1])
 
 
 def test_zero_rhs_gives_zero_without_nan():
