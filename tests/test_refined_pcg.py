@@ -91,7 +91,9 @@ def test_mixed_precision_derivative_solves_equal_double_precision_ones():
     # A constrained system with a coarse space (its factor is rounded to float32 too);
     # derivatives with respect to b and A's blocks (dA·Δv).
     # The rollouts of tests/test_gradients.py and tests/test_physics.py run mixed by default.
-    model, blocks, b = _system(nx=4, coarse_aggregates=4)
+    # The projected Jacobian: the exact one is indefinite on this perturbed grid, where every
+    # solve breaks down and both precisions gave all-NaN derivatives (which compared equal).
+    model, blocks, b = _system(nx=4, coarse_aggregates=4, jacobian="projected")
     assert model.coarse is not None
     S, z = (jnp.asarray(a) for a in _constraints(model.n_vertices, None))
     c = jnp.asarray(np.random.default_rng(4).standard_normal(b.shape))
@@ -108,10 +110,12 @@ def test_mixed_precision_derivative_solves_equal_double_precision_ones():
     assert not np.array_equal(np.asarray(g["mixed"][0]), np.asarray(g["double"][0]))
     # ... but the same derivatives.
     for a, d in zip(g["mixed"], g["double"]):
+        assert np.all(np.isfinite(np.asarray(a))) and np.all(np.isfinite(np.asarray(d)))
         np.testing.assert_allclose(np.asarray(a), np.asarray(d), rtol=1e-8, atol=1e-10 * np.abs(np.asarray(d)).max())
     tangents = (c, 1e-2 * blocks)
     jvp = jax.jit(lambda p: jax.jvp(lambda bb, blk: loss(bb, blk, p), args, tangents)[1], static_argnums=0)
     t = {p: jvp(p) for p in ("mixed", "double")}
+    assert np.isfinite(float(t["mixed"])) and np.isfinite(float(t["double"]))
     np.testing.assert_allclose(float(t["mixed"]), float(t["double"]), rtol=1e-8)
     with pytest.raises(ValueError, match="derivative_precision"):
         loss(*args, "single")

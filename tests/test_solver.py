@@ -82,8 +82,10 @@ def test_mpcg_matches_dense_constrained_solve(permute, two_level, filtered_at):
 def test_filtering_at_the_constrained_vertices_only_changes_nothing(permute):
     """Â and S(b − Az) computed at the vertices where S ≠ I only (banded storage: a copy of A
     with those rows and columns filtered) equal the full filtering, and so do the solve's
-    derivatives (the sparse right-hand-side filter is transposed in reverse mode)."""
-    model, blocks, b = _system(permute, nx=4)
+    derivatives (the sparse right-hand-side filter is transposed in reverse mode). The
+    projected Jacobian: the exact one is indefinite on the unpermuted 4×4 grid, where the
+    solves break down and both derivatives came out all NaN (which compared equal)."""
+    model, blocks, b = _system(permute, nx=4, jacobian="projected")
     st, n = model.structure, model.n_vertices
     S, z = _constraints(n, None)
     S9 = mpcg.to_rows(jnp.asarray(S))
@@ -101,9 +103,11 @@ def test_filtering_at_the_constrained_vertices_only_changes_nothing(permute):
     bb = jnp.asarray(b)
     np.testing.assert_allclose(float(loss(bb, CONSTRAINED)), float(loss(bb, None)), rtol=1e-10)
     g_part, g_full = jax.grad(loss)(bb, CONSTRAINED), jax.grad(loss)(bb, None)
+    assert np.all(np.isfinite(np.asarray(g_full)))
     np.testing.assert_allclose(np.asarray(g_part), np.asarray(g_full), rtol=1e-8,
                                atol=1e-10 * np.abs(np.asarray(g_full)).max())
     t_part = jax.jvp(lambda y: loss(y, CONSTRAINED), (bb,), (c,))[1]
+    assert np.isfinite(float(t_part))
     np.testing.assert_allclose(float(t_part), float(jax.jvp(lambda y: loss(y, None), (bb,), (c,))[1]),
                                rtol=1e-8)
 
