@@ -233,7 +233,6 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
     # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
     # from it instead of differentiating the block assembly.
     product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
-    A_rows = lambda y: _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], y)
     if cfg.integrator in U_IS_C_TIMES_V:
         # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
         # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one
@@ -264,10 +263,11 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if model.colliders:
-        # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s.
-        # (the full right-hand side is rhs − A·shift)
+        # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s: A(Δv + s) − rhs,
+        # the full right-hand side being rhs − A·shift.
         u = dv if shift is None else dv + shift
-        J_n = jnp.where(contact, jnp.sum((A_rows(u.T).T - rhs) * normal, axis=1), 0.0)
+        Au = _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], u.T).T
+        J_n = jnp.where(contact, jnp.sum((Au - rhs) * normal, axis=1), 0.0)
         vn = jnp.sum(v_new * normal, axis=1, keepdims=True)
         vt = v_new - vn * normal
         vt_norm = jnp.sqrt(jnp.sum(vt * vt, axis=1) + 1e-30)
