@@ -55,22 +55,34 @@ three vertices; its velocity Jacobian −k_a·a/9·n̂n̂ᵀ couples every verte
 dependence of n̂ on x is not linearised (as B&W). Gravity is f = m g with lumped
 masses m = ρ·Σa/3.
 
+**Derivatives of the forces.** Forward mode differentiates the force code itself. Reverse mode
+uses the hand-written gradient of :mod:`clothjax.forces_vjp` (joined to forward mode as its
+transpose by :func:`clothjax.custom_transpose.linear`), which is cheaper than JAX's transpose of
+the element code on XLA:CPU. Derivatives with respect to the model's own arrays (its rest shape)
+fall back to autodiff.
+
 Element matrices are arrays ``M[i, a, j, b, *batch]`` (local vertices i, j and
 components a, b) with the batch axes last: element-wise code that XLA runs fast on CPU.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float
 
 from . import layout as lay
 from . import vec3
 from .bend import dihedral_angle
+from .custom_transpose import linear
 from .materialise import keep, runtime_one
+from .params import PARAM_FIELDS
 from .stretch_shear import area_factor, conditions, deformation, uv_weights
 
 # Force terms, in the order of ``ElementTerms.finite`` (used to name an exploding term).
@@ -375,7 +387,7 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
         # Σ_w Σ_b H[:, :, w, b] u_wb, on parts (reverse mode pads each index of H to H's size).
         y_bend = y_bend + vec3.mul(c_h, sum(Hwb * Ubwb for Hw, Ubw in zip(vec3.parts(H, 2), vec3.parts(Ub))
                                             for Hwb, Ubwb in zip(vec3.parts(Hw, 2), vec3.parts(Ubw))))
-    # Zero at invalid stencil slots already: the factors are (:func:`_force_terms`).
+    # Zero at invalid stencil slots already: the factors are (:func:`_factors`).
     return lay.scatter(TL, y_tri, n) + lay.scatter(BL, y_bend, n)
 
 
@@ -396,14 +408,10 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
     Element-wise outputs (factors, energies) are in the model's element layouts;
     :func:`clothjax.layout.to_elements` maps them to element order.
     """
-    n = x.shape[0]
     TL, BL = model.tri_layout, model.bend_layout
-    tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g) = _force_terms(model, params, x, v, bend_hessian)
-    # Elastic and damping parts scattered together, as 6 components per vertex.
-    cat = lambda a, b: jnp.concatenate([a, b], axis=1)
-    f_both = lay.scatter(TL, cat(f_st + f_sh, f_dt + f_dr), n) + lay.scatter(BL, cat(f_b, f_db), n)
-    f_damp = f_both[:, 3:]
-    f = f_both[:, :3] + f_damp + f_g
+    tf, bf = _factors(model, params, x, bend_hessian)
+    f_elastic, f_damp = _internal_forces(model, params, x, v, tf, bf)
+    f = f_elastic + f_damp + _gravity(model, params, x)
     # A non-finite term makes the summed force non-finite (NaN and ±Inf propagate through
     # the sums), so one check of f suffices here; :func:`force_terms_finite` names the
     # exploding term afterwards (checking every element array each step cost ~10 % of a step).
@@ -417,20 +425,33 @@ def element_terms(model, params, x, v, *, bend_hessian: bool = True) -> ElementT
 
 def force_terms_finite(model, params, x, v) -> Bool[Array, " 6"]:
     """Whether each of :data:`FORCE_TERMS` is finite everywhere at ``(x, v)``, ``(6,)`` bool."""
-    _, _, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g) = _force_terms(model, params, x, v, False)
+    tf, bf = _factors(model, params, x, False)
+    f_st, f_sh, f_dt, f_dr, f_b, f_db = _element_forces(model, params, v, tf, bf)
     allf = lambda a: jnp.all(jnp.isfinite(a))
-    return jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr), allf(f_g)])
+    return jnp.stack([allf(f_st), allf(f_sh), allf(f_b), allf(f_dt) & allf(f_db), allf(f_dr),
+                      allf(_gravity(model, params, x))])
 
 
-def _force_terms(model, params, x, v, bend_hessian):
-    """Factors, element forces (stretch, shear, stretch/shear damping, drag, bend, bend
-    damping; zero at invalid stencil slots) in the model's element layouts, and the vertex
-    gravity forces."""
+def _factors(model, params, x, bend_hessian):
+    """The triangle and bend factors at ``x``, zero at the stencil layouts' invalid slots."""
     TL, BL = model.tri_layout, model.bend_layout
     one = runtime_one(x)
-    # The factors are zero at the stencil layouts' invalid slots, and so are the forces.
     tf = triangle_factors(lay.gather(TL, x), model.tri_duv_inv, model.tri_area, params,
                           model.area_scaling, one=one, valid=TL.valid)
+    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian, one=one, valid=BL.valid)
+    return tf, bf
+
+
+def _gravity(model, params, x):
+    """f = m g per vertex, N."""
+    return vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
+
+
+def _element_forces(model, params, v, tf, bf):
+    """Element forces (stretch, shear, stretch/shear damping, drag, bend, bend damping; zero at
+    invalid stencil slots, as the factors are) in the model's element layouts."""
+    TL, BL = model.tri_layout, model.bend_layout
+    one = runtime_one(v)
     V = lay.gather(TL, v)
     C_u, C_v, C_s = tf.C
     # Stretch: f_i = −k_st (C_u s cu_i ŵ_u + C_v s cv_i ŵ_v); shear: f_i = −k_sh C_s g_i.
@@ -446,12 +467,97 @@ def _force_terms(model, params, x, v, bend_hessian):
     v_mean = sum(vec3.parts(V)) / 3.0
     fd = sc(-params.k_drag * tf.area * keep(vec3.dot(tf.n_hat, v_mean), one) / 3.0, tf.n_hat)
     f_dr = vec3.spread(fd, 3)
-
-    bf = bend_factors(lay.gather(BL, x), hessian=bend_hessian, one=one, valid=BL.valid)
     f_b = sc(-params.k_bend * bf.theta, bf.grad)
     f_db = sc(-params.d_bend * keep(_contract(bf.grad, lay.gather(BL, v)), one), bf.grad)
-    f_g = vertex_masses(model.mesh, params)[:, None] * model.gravity.astype(x.dtype)
-    return tf, bf, (f_st, f_sh, f_dt, f_dr, f_b, f_db, f_g)
+    return f_st, f_sh, f_dt, f_dr, f_b, f_db
+
+
+@jax.custom_jvp
+def _internal_forces(model, params, x, v, tf, bf):
+    """The elastic (stretch, shear, bend) and the damping (their damping, drag) forces
+    ``(n_vert, 3)`` each, N, from the factors ``tf``, ``bf`` at ``x``.
+
+    Differentiated with respect to ``x``, ``v`` and ``params`` directly (the factors' own
+    tangents are implied by them and ignored): forward mode by autodiff of the force code,
+    reverse mode by its hand-written transpose (:mod:`clothjax.forces_vjp`)."""
+    n = x.shape[0]
+    TL, BL = model.tri_layout, model.bend_layout
+    f_st, f_sh, f_dt, f_dr, f_b, f_db = _element_forces(model, params, v, tf, bf)
+    # Elastic and damping parts scattered together, as 6 components per vertex.
+    cat = lambda a, b: jnp.concatenate([a, b], axis=1)
+    f_both = lay.scatter(TL, cat(f_st + f_sh, f_dt + f_dr), n) + lay.scatter(BL, cat(f_b, f_db), n)
+    return f_both[:, :3], f_both[:, 3:]
+
+
+def _forces_of_state(model, params, x, v):
+    tf, bf = _factors(model, params, x, False)
+    return _internal_forces.fun(model, params, x, v, tf, bf)
+
+
+def _full_tangents(res, lin):
+    """``(dx, dv, dparams)`` with zeros where ``lin`` has none (see :func:`_internal_forces_jvp`)."""
+    model, params, x, v = res
+    dx, dv, dp = lin
+    zeros = {k: jnp.zeros_like(getattr(params, k)) for k in PARAM_FIELDS}
+    d_params = eqx.tree_at(lambda p: tuple(getattr(p, k) for k in PARAM_FIELDS), params,
+                           tuple(dp.get(k, zeros[k]) for k in PARAM_FIELDS))
+    return (jnp.zeros_like(x) if dx is None else dx, jnp.zeros_like(v) if dv is None else dv, d_params)
+
+
+def _forces_tangent(res, lin):
+    model, params, x, v = res
+    return jax.jvp(lambda x, v, p: _forces_of_state(model, p, x, v), (x, v, params), _full_tangents(res, lin))[1]
+
+
+def _forces_transpose(res, cts, lin_structure):
+    from .forces_vjp import bend_force_vjp, triangle_force_vjp
+
+    model, params, x, v = res
+    ct_elastic, ct_damp = cts
+    TL, BL = model.tri_layout, model.bend_layout
+    gx_t, gv_t, gp_t = triangle_force_vjp(TL, model.tri_duv_inv, model.tri_area, model.area_scaling, params,
+                                          x, v, ct_elastic, ct_damp)
+    gx_b, gv_b, gp_b = bend_force_vjp(BL, params, x, v, ct_elastic, ct_damp)
+    grads = {**gp_t, **gp_b}
+    has_x, has_v, names = lin_structure
+    d_params = {k: (grads[k] if k in grads else jnp.zeros(())).astype(getattr(params, k).dtype) for k in names}
+    return gx_t + gx_b if has_x else None, gv_t + gv_b if has_v else None, d_params
+
+
+def _is_zero(t):
+    return isinstance(t, SymbolicZero)
+
+
+def _instantiate(p, t):
+    """A tangent for primal ``p``: ``t``, or zeros (float0 for integer and boolean arrays)."""
+    if not _is_zero(t):
+        return t
+    if jnp.issubdtype(jnp.result_type(p), jnp.inexact):
+        return jnp.zeros_like(p)
+    return np.zeros(jnp.shape(p), jax.dtypes.float0)
+
+
+@partial(_internal_forces.defjvp, symbolic_zeros=True)
+def _internal_forces_jvp(primals, tangents):
+    model, params, x, v, tf, bf = primals
+    d_model, d_params, dx, dv, _, _ = tangents
+    out = _internal_forces(model, params, x, v, tf, bf)
+    # The hand-written transpose covers scalar parameters and a fixed model; anything else
+    # (derivatives with respect to the rest shape, per-element parameter arrays) is left to autodiff.
+    if (not all(_is_zero(t) for t in jax.tree_util.tree_leaves(d_model, is_leaf=_is_zero))
+            or any(jnp.ndim(p) for p in jax.tree_util.tree_leaves(params))):
+        inst = lambda p, t: jax.tree_util.tree_map(_instantiate, p, t, is_leaf=_is_zero)
+        return out, jax.jvp(lambda m, p, x, v: _forces_of_state(m, p, x, v), (model, params, x, v),
+                            (inst(model, d_model), inst(params, d_params), inst(x, dx), inst(v, dv)))[1]
+    # Only the non-zero tangents are linear inputs (the transpose of a linear_call needs all of
+    # its linear inputs to be unknowns); which ones they are is static.
+    names = tuple(k for k in PARAM_FIELDS if not _is_zero(getattr(d_params, k)))
+    lin = (None if _is_zero(dx) else dx, None if _is_zero(dv) else dv, {k: getattr(d_params, k) for k in names})
+    structure = (lin[0] is not None, lin[1] is not None, names)
+    if not (structure[0] or structure[1] or names):
+        return out, tuple(jnp.zeros_like(o) for o in out)
+    return out, linear(_forces_tangent, partial(_forces_transpose, lin_structure=structure), (model, params, x, v),
+                       lin)
 
 
 def element_energies(mesh, params, x, area_scaling: str = "sqrt"):

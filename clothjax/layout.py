@@ -116,15 +116,24 @@ def mask(layout: ElementLayout, values):
 def scatter(layout: ElementLayout, F, n: int):
     """Sum per-element vertex vectors ``F (m, c, *batch)`` (already masked, c components,
     usually 3) onto vertices: ``(n, c)``."""
-    c = F.shape[1]
     if not layout.is_stencil:
+        c = F.shape[1]
         vals = jnp.moveaxis(F, (0, 1), (1, 2)).reshape(-1, c)
         return jnp.zeros((n, c), F.dtype).at[layout.elems.reshape(-1)].add(vals)
-    lo, hi = _pads(layout.deltas)
-    out = jnp.zeros((c, n + lo + hi), F.dtype)
     # Unstacked, not indexed: reverse mode transposes an unstack into a stack, an index
     # F[i, :, g] into a zero-padded copy of the whole of F (~2.6 MB per slot on hanging66).
-    for i, Fi in enumerate(jnp.unstack(F)):
+    return scatter_rows(layout, jnp.unstack(F), n)
+
+
+def scatter_rows(layout: ElementLayout, rows, n: int):
+    """:func:`scatter` of ``F`` given as its ``m`` rows ``(c, *batch)``: each row's sums then
+    read it directly, with no stacked ``F`` written and re-read in between."""
+    if not layout.is_stencil:
+        return scatter(layout, jnp.stack(rows), n)
+    c = rows[0].shape[0]
+    lo, hi = _pads(layout.deltas)
+    out = jnp.zeros((c, n + lo + hi), rows[0].dtype)
+    for i, Fi in enumerate(rows):
         for d, Fig in zip(layout.deltas, jnp.unstack(Fi, axis=1)):
             out = out.at[:, lo + d[i]: lo + d[i] + n].add(Fig)
     return out[:, lo: lo + n].T

@@ -1,0 +1,51 @@
+"""A linear map with a hand-written transpose, under jit, grad, jvp and vmap.
+
+Derivative rules here are ``jax.custom_jvp`` so that forward mode (``jacfwd``, which
+optimistix's Levenberg–Marquardt uses) works. Reverse mode then transposes the rule's tangent
+code, and for element code that transpose is slow on XLA:CPU (:mod:`clothjax.forces_vjp`).
+:func:`linear` lets a rule give its tangent as a linear map *and* that map's transpose:
+forward mode evaluates the map, reverse mode the transpose. It is
+``jax.custom_derivatives.linear_call``, to which this module adds the batching rule that
+JAX 0.10.2 lacks (so ``vmap`` of a gradient works): a batched call is a ``linear_call`` of
+the vmapped map and the vmapped transpose.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax._src.custom_derivatives import linear_call_p
+from jax.custom_derivatives import linear_call
+from jax.extend import core
+from jax._src.interpreters import batching
+
+
+def linear(fun, fun_transpose, residuals, linear_args):
+    """``fun(residuals, linear_args)``, linear in ``linear_args``, whose transpose with respect
+    to them is ``fun_transpose(residuals, cotangents)`` (``jax.custom_derivatives.linear_call``)."""
+    return linear_call(fun, fun_transpose, residuals, linear_args)
+
+
+def _batch_linear_call(args, dims, *, callee, transpose_thunk, num_callee_consts, num_res):
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    args = [jnp.moveaxis(a, d, 0) if d is not None else jnp.broadcast_to(a, (size,) + jnp.shape(a))
+            for a, d in zip(args, dims)]
+    consts, res, lin = args[:num_callee_consts], args[num_callee_consts:num_callee_consts + num_res], \
+        args[num_callee_consts + num_res:]
+    t_jaxpr, t_consts = transpose_thunk()
+    run = lambda jaxpr, *a: core.jaxpr_as_fun(jaxpr)(*a)
+
+    def fun(r, l):
+        c, r = r
+        return jax.vmap(lambda c, r, l: run(callee, *c, *r, *l))(c, r, l)
+
+    def fun_t(r, ct):
+        _, r = r
+        return jax.vmap(lambda r, ct: run(t_jaxpr, *t_consts, *r, *ct))(r, ct)
+
+    out = linear_call(fun, fun_t, (consts, res), lin)
+    return out, [0] * len(out)
+
+
+if linear_call_p not in batching.fancy_primitive_batchers:
+    batching.primitive_batchers[linear_call_p] = _batch_linear_call

@@ -1,0 +1,113 @@
+"""The forces' hand-written reverse mode (clothjax/forces_vjp.py) against autodiff and finite
+differences, in both layouts, and under vmap."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import clothjax as cj
+from clothjax import forces
+from clothjax.params import PARAM_FIELDS
+
+from .helpers import perturbed_grid
+
+# Rest stretches off 1 and a tilted velocity field, so every term (compression, tension,
+# damping of every condition, drag) contributes to each derivative.
+PARAMS = cj.ClothParams(k_stretch=100.0, k_shear=10.0, k_bend=1e-3, d_stretch=20.0, d_shear=2.0,
+                        d_bend=2e-4, k_drag=0.3, b_u=1.01, b_v=0.98)
+
+
+def _scene(permute, area_scaling="sqrt"):
+    mesh, x = perturbed_grid(4, 3, permute=permute)
+    model = cj.make_model(mesh, area_scaling=area_scaling)
+    assert model.tri_layout.is_stencil == (not permute)
+    rng = np.random.default_rng(3)
+    v = jnp.asarray(0.3 * rng.standard_normal(x.shape))
+    return model, jnp.asarray(x), v, rng
+
+
+def _forces(model):
+    def f(p, x, v):
+        t = forces.element_terms(model, p, x, v, bend_hessian=False)
+        return t.f, t.f_damp
+    return f
+
+
+def _reference(model):
+    """The same forces with the custom derivative rule bypassed: plain autodiff."""
+    def f(p, x, v):
+        tf, bf = forces._factors(model, p, x, False)
+        f_el, f_d = forces._internal_forces.fun(model, p, x, v, tf, bf)
+        return f_el + f_d + forces._gravity(model, p, x), f_d
+    return f
+
+
+@pytest.mark.parametrize("permute", [False, True])
+@pytest.mark.parametrize("area_scaling", ["sqrt", "baraff_witkin"])
+def test_hand_written_reverse_mode_equals_autodiff(permute, area_scaling):
+    model, x, v, rng = _scene(permute, area_scaling)
+    cts = tuple(jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+    got = jax.vjp(_forces(model), PARAMS, x, v)[1](cts)
+    want = jax.vjp(_reference(model), PARAMS, x, v)[1](cts)
+    for name in PARAM_FIELDS:
+        np.testing.assert_allclose(getattr(got[0], name), getattr(want[0], name), rtol=1e-10, atol=1e-12,
+                                   err_msg=name)
+    for k, label in ((1, "x"), (2, "v")):
+        scale = float(jnp.max(jnp.abs(want[k])))
+        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-11 * scale, err_msg=label)
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_reverse_mode_is_the_transpose_of_forward_mode_and_matches_differences(permute):
+    # Forward mode evaluates the force code's own tangent and reverse mode the hand-written
+    # transpose: <λ, J t> = <Jᵀλ, t> ties the two together, and a central difference pins J.
+    model, x, v, rng = _scene(permute)
+    f = lambda p, x, v: jnp.concatenate(_forces(model)(p, x, v), axis=1)
+    dp = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.uniform(0.5, 1.5)) * a, PARAMS)
+    dx, dv = (jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+    lam = jnp.asarray(rng.standard_normal((x.shape[0], 6)))
+    Jt = jax.jvp(f, (PARAMS, x, v), (dp, dx, dv))[1]
+    gp, gx, gv = jax.vjp(f, PARAMS, x, v)[1](lam)
+    lhs = float(jnp.sum(lam * Jt))
+    rhs = float(sum(jnp.sum(getattr(gp, k) * getattr(dp, k)) for k in PARAM_FIELDS)
+                + jnp.sum(gx * dx) + jnp.sum(gv * dv))
+    assert abs(lhs - rhs) <= 1e-10 * max(abs(lhs), 1.0)
+    eps = 1e-6
+    step = lambda s: f(jax.tree_util.tree_map(lambda a, d: a + s * d, PARAMS, dp), x + s * dx, v + s * dv)
+    fd = (step(eps) - step(-eps)) / (2 * eps)
+    np.testing.assert_allclose(Jt, fd, rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(fd))))
+
+
+def test_vmapped_gradients_equal_one_at_a_time():
+    model, x, v, rng = _scene(False)
+    w = jnp.asarray(rng.standard_normal(x.shape))
+
+    def loss(k_bend, x):
+        f, f_d = _forces(model)(PARAMS.replace(k_bend=k_bend), x, v)
+        return jnp.sum(w * f) + jnp.sum(f_d ** 2)
+
+    kb = jnp.array([1e-3, 3e-3])
+    xs = jnp.stack([x, x + 0.01 * w])
+    got = jax.vmap(jax.grad(loss, argnums=(0, 1)))(kb, xs)
+    for i in range(2):
+        want = jax.grad(loss, argnums=(0, 1))(kb[i], xs[i])
+        np.testing.assert_allclose(got[0][i], want[0], rtol=1e-12)
+        np.testing.assert_allclose(got[1][i], want[1], rtol=1e-12, atol=1e-14)
+
+
+def test_rest_shape_derivatives_fall_back_to_autodiff():
+    # The hand-written transpose assumes a fixed model; a derivative with respect to the model's
+    # own arrays (here the triangles' rest areas) takes autodiff instead, and stays right.
+    model, x, v, rng = _scene(False)
+    w = jnp.asarray(rng.standard_normal(x.shape))
+
+    def loss(area, ref=False):
+        m = eqx.tree_at(lambda m: m.tri_area, model, area)
+        f = (_reference if ref else _forces)(m)(PARAMS, x, v)[0]
+        return jnp.sum(w * f)
+
+    area = model.tri_area
+    np.testing.assert_allclose(jax.grad(loss)(area), jax.grad(lambda a: loss(a, True))(area), rtol=1e-10,
+                               atol=1e-12)
