@@ -7,7 +7,14 @@ code, and for element code that transpose is slow on XLA:CPU (:mod:`clothjax.for
 forward mode evaluates the map, reverse mode the transpose. It is
 ``jax.custom_derivatives.linear_call``, to which this module adds the batching rule that
 JAX 0.10.2 lacks (so ``vmap`` of a gradient works): a batched call is a ``linear_call`` of
-the vmapped map and the vmapped transpose.
+the vmapped map and the vmapped transpose. It also extends JAX's derivative rule, which
+requires the residuals to be constants, to residuals that carry tangents (second derivatives
+such as ``jacfwd(jacfwd(...))`` or ``grad`` of a ``jvp``):
+
+    d[T(r) l] = T(r) dl + (∂/∂r [T(r) l]) dr,
+
+the second term by autodiff of the map itself; and JAX's transpose rule, which requires every
+linear input to be an unknown, to linear inputs that are known constants (zero tangents there).
 """
 
 from __future__ import annotations
@@ -17,7 +24,8 @@ import jax.numpy as jnp
 from jax._src.custom_derivatives import linear_call_p
 from jax.custom_derivatives import linear_call
 from jax.extend import core
-from jax._src.interpreters import batching
+from jax._src import core as jax_core
+from jax._src.interpreters import ad, batching
 
 
 def linear(fun, fun_transpose, residuals, linear_args):
@@ -49,3 +57,37 @@ def _batch_linear_call(args, dims, *, callee, transpose_thunk, num_callee_consts
 
 if linear_call_p not in batching.fancy_primitive_batchers:
     batching.primitive_batchers[linear_call_p] = _batch_linear_call
+
+
+def _jvp_linear_call(primals, tangents, *, callee, transpose_thunk, num_callee_consts, num_res):
+    params = dict(callee=callee, transpose_thunk=transpose_thunk, num_callee_consts=num_callee_consts,
+                  num_res=num_res)
+    k = num_callee_consts + num_res
+    res, lin = primals[:k], primals[k:]
+    d_res, d_lin = tangents[:k], tangents[k:]
+    out = linear_call_p.bind(*primals, **params)
+    d_lin = [ad.instantiate_zeros(t) for t in d_lin]
+    d_out = linear_call_p.bind(*res, *d_lin, **params)
+    if not all(type(t) is ad.Zero for t in d_res):
+        d_res = [ad.instantiate_zeros(t) for t in d_res]
+        by_res = jax.jvp(lambda *r: core.jaxpr_as_fun(callee)(*r, *lin), tuple(res), tuple(d_res))[1]
+        d_out = [a + b for a, b in zip(d_out, by_res)]
+    return out, d_out
+
+
+ad.primitive_jvps[linear_call_p] = _jvp_linear_call
+_jax_transpose = ad.primitive_transposes[linear_call_p]
+
+
+def _transpose_linear_call(cts, *args, num_callee_consts, num_res, **params):
+    k = num_callee_consts + num_res
+    known = [not ad.is_undefined_primal(a) for a in args[k:]]
+    if not any(known):
+        return _jax_transpose(cts, *args, num_callee_consts=num_callee_consts, num_res=num_res, **params)
+    # A known linear input adds a constant to the output: it takes no cotangent.
+    lin = [ad.UndefinedPrimal(jax_core.typeof(a)) if kn else a for a, kn in zip(args[k:], known)]
+    out = _jax_transpose(cts, *args[:k], *lin, num_callee_consts=num_callee_consts, num_res=num_res, **params)
+    return list(out[:k]) + [None if kn else o for o, kn in zip(out[k:], known)]
+
+
+ad.primitive_transposes[linear_call_p] = _transpose_linear_call

@@ -55,11 +55,13 @@ three vertices; its velocity Jacobian −k_a·a/9·n̂n̂ᵀ couples every verte
 dependence of n̂ on x is not linearised (as B&W). Gravity is f = m g with lumped
 masses m = ρ·Σa/3.
 
-**Derivatives of the forces.** Forward mode differentiates the force code itself. Reverse mode
-uses the hand-written gradient of :mod:`clothjax.forces_vjp` (joined to forward mode as its
-transpose by :func:`clothjax.custom_transpose.linear`), which is cheaper than JAX's transpose of
-the element code on XLA:CPU. Derivatives with respect to the model's own arrays (its rest shape)
-fall back to autodiff.
+**Derivatives of the forces and of the projected product.** Forward mode differentiates the
+force code (and :func:`projected_product`, whose tangent is the implicit solves' dA·u) itself.
+Reverse mode uses the hand-written gradients of :mod:`clothjax.forces_vjp`, joined to forward
+mode as its transpose by :func:`clothjax.custom_transpose.linear`: cheaper than JAX's transpose
+of the element code on XLA:CPU. Derivatives with respect to the model's own arrays (its rest
+shape) fall back to autodiff. The exact Jacobian's product keeps autodiff in both modes (its
+derivative needs third derivatives of θ).
 
 Element matrices are arrays ``M[i, a, j, b, *batch]`` (local vertices i, j and
 components a, b) with the batch axes last: element-wise code that XLA runs fast on CPU.
@@ -391,6 +393,74 @@ def element_product(layouts, tf: TriangleFactors, bf: BendFactors, params, u, *,
     return lay.scatter(TL, y_tri, n) + lay.scatter(BL, y_bend, n)
 
 
+@jax.custom_jvp
+def projected_product(model, params, k_weight, d_weight, x, tf, bf, u):
+    """:func:`element_product` of the projected Jacobian, Σ_e M_e u_e ``(n_vert, 3)``, from the
+    factors ``tf``, ``bf`` at ``x``.
+
+    Differentiated with respect to ``params``, the weights, ``x`` and ``u`` directly (the factors'
+    tangents are implied and ignored), like :func:`_internal_forces`: forward mode by autodiff,
+    reverse mode by the hand-written gradient of φ = λᵀ M u (:func:`clothjax.forces_vjp.triangle_product_vjp`,
+    :func:`~clothjax.forces_vjp.bend_product_vjp`). The implicit solves' dA·(Δv + s) is this
+    product's tangent."""
+    return element_product((model.tri_layout, model.bend_layout), tf, bf, params, u, k_weight=k_weight,
+                           d_weight=d_weight, jacobian="projected")
+
+
+def _product_of_state(model, params, k_weight, d_weight, x, u):
+    tf, bf = _factors(model, params, x, False)
+    return projected_product.fun(model, params, k_weight, d_weight, x, tf, bf, u)
+
+
+def _product_tangent(res, lin):
+    model, params, k_weight, d_weight, x, u = res
+    primals = dict(params=params, k_weight=k_weight, d_weight=d_weight, x=x, u=u)
+    tangents = _full(primals, lin)
+    f = lambda a: _product_of_state(model, a["params"], a["k_weight"], a["d_weight"], a["x"], a["u"])
+    return jax.jvp(f, (primals,), (tangents,))[1]
+
+
+def _product_transpose(res, ct, names):
+    from .forces_vjp import bend_product_vjp, triangle_product_vjp
+
+    model, params, k_weight, d_weight, x, u = res
+    TL, BL = model.tri_layout, model.bend_layout
+    gx_t, g_t = triangle_product_vjp(TL, model.tri_duv_inv, model.tri_area, model.area_scaling, params,
+                                     k_weight, d_weight, x, u, ct)
+    gx_b, g_b = bend_product_vjp(BL, params, k_weight, d_weight, x, u, ct)
+    grads = {k: g_t.get(k, 0.0) + g_b.get(k, 0.0) for k in set(g_t) | set(g_b)}
+    grads["x"] = gx_t + gx_b
+    out = {}
+    for k in names:
+        if k == "u":   # M is symmetric: ∂(λᵀ M u)/∂u = M λ.
+            tf, bf = _factors(model, params, x, False)
+            out[k] = projected_product.fun(model, params, k_weight, d_weight, x, tf, bf, ct)
+        elif k in ("x", "k_weight", "d_weight"):
+            out[k] = jnp.asarray(grads[k]).astype(res[("k_weight", "d_weight", "x").index(k) + 2].dtype)
+        else:
+            out[k] = jnp.asarray(grads.get(k, 0.0)).astype(getattr(params, k).dtype)
+    return out
+
+
+@partial(projected_product.defjvp, symbolic_zeros=True)
+def _projected_product_jvp(primals, tangents):
+    model, params, k_weight, d_weight, x, tf, bf, u = primals
+    d_model, d_params, d_kw, d_dw, dx, _, _, du = tangents
+    out = projected_product(*primals)
+    if _needs_autodiff(d_model, params):
+        inst = lambda p, t: jax.tree_util.tree_map(_instantiate, p, t, is_leaf=_is_zero)
+        f = lambda m, p, kw, dw, x, u: _product_of_state(m, p, kw, dw, x, u)
+        primal_args = (model, params, k_weight, d_weight, x, u)
+        return out, jax.jvp(f, primal_args, tuple(inst(p, t) for p, t in zip(
+            primal_args, (d_model, d_params, d_kw, d_dw, dx, du))))[1]
+    lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, "k_weight": d_kw, "d_weight": d_dw,
+                 "x": dx, "u": du})
+    if not lin:
+        return out, jnp.zeros_like(out)
+    return out, linear(_product_tangent, partial(_product_transpose, names=tuple(lin)),
+                       (model, params, k_weight, d_weight, x, u), lin)
+
+
 def _contract(J, V):
     """Σ_i Σ_a J[i, a] V[i, a] for ``(m, 3, *batch)`` arrays."""
     return sum(vec3.dot(Ji, Vi) for Ji, Vi in zip(vec3.parts(J), vec3.parts(V)))
@@ -494,22 +564,32 @@ def _forces_of_state(model, params, x, v):
     return _internal_forces.fun(model, params, x, v, tf, bf)
 
 
-def _full_tangents(res, lin):
-    """``(dx, dv, dparams)`` with zeros where ``lin`` has none (see :func:`_internal_forces_jvp`)."""
-    model, params, x, v = res
-    dx, dv, dp = lin
-    zeros = {k: jnp.zeros_like(getattr(params, k)) for k in PARAM_FIELDS}
-    d_params = eqx.tree_at(lambda p: tuple(getattr(p, k) for k in PARAM_FIELDS), params,
-                           tuple(dp.get(k, zeros[k]) for k in PARAM_FIELDS))
-    return (jnp.zeros_like(x) if dx is None else dx, jnp.zeros_like(v) if dv is None else dv, d_params)
+def _live(tangents):
+    """The non-zero ``tangents`` (a dict): the linear inputs of a :func:`linear` call, whose
+    transpose needs every linear input to be an unknown. Which ones they are is static."""
+    return {k: t for k, t in tangents.items() if not _is_zero(t)}
+
+
+def _full(primals, lin):
+    """Tangents for the dict ``primals``: ``lin``'s, zeros elsewhere (``params`` by field)."""
+    out = {}
+    for k, p in primals.items():
+        if k == "params":
+            out[k] = eqx.tree_at(lambda q: tuple(getattr(q, f) for f in PARAM_FIELDS), p,
+                                 tuple(lin.get(f, jnp.zeros_like(getattr(p, f))) for f in PARAM_FIELDS))
+        else:
+            out[k] = lin.get(k, jnp.zeros_like(p))
+    return out
 
 
 def _forces_tangent(res, lin):
     model, params, x, v = res
-    return jax.jvp(lambda x, v, p: _forces_of_state(model, p, x, v), (x, v, params), _full_tangents(res, lin))[1]
+    primals = dict(params=params, x=x, v=v)
+    f = lambda a: _forces_of_state(model, a["params"], a["x"], a["v"])
+    return jax.jvp(f, (primals,), (_full(primals, lin),))[1]
 
 
-def _forces_transpose(res, cts, lin_structure):
+def _forces_transpose(res, cts, names):
     from .forces_vjp import bend_force_vjp, triangle_force_vjp
 
     model, params, x, v = res
@@ -518,10 +598,9 @@ def _forces_transpose(res, cts, lin_structure):
     gx_t, gv_t, gp_t = triangle_force_vjp(TL, model.tri_duv_inv, model.tri_area, model.area_scaling, params,
                                           x, v, ct_elastic, ct_damp)
     gx_b, gv_b, gp_b = bend_force_vjp(BL, params, x, v, ct_elastic, ct_damp)
-    grads = {**gp_t, **gp_b}
-    has_x, has_v, names = lin_structure
-    d_params = {k: (grads[k] if k in grads else jnp.zeros(())).astype(getattr(params, k).dtype) for k in names}
-    return gx_t + gx_b if has_x else None, gv_t + gv_b if has_v else None, d_params
+    grads = {**gp_t, **gp_b, "x": gx_t + gx_b, "v": gv_t + gv_b}
+    return {k: grads[k] if k in ("x", "v") else jnp.asarray(grads.get(k, 0.0)).astype(getattr(params, k).dtype)
+            for k in names}
 
 
 def _is_zero(t):
@@ -537,27 +616,26 @@ def _instantiate(p, t):
     return np.zeros(jnp.shape(p), jax.dtypes.float0)
 
 
+def _needs_autodiff(d_model, params):
+    """Whether a derivative is outside the hand-written transposes: one with respect to the
+    model's own arrays (its rest shape), or with non-scalar parameters."""
+    return (not all(_is_zero(t) for t in jax.tree_util.tree_leaves(d_model, is_leaf=_is_zero))
+            or any(jnp.ndim(p) for p in jax.tree_util.tree_leaves(params)))
+
+
 @partial(_internal_forces.defjvp, symbolic_zeros=True)
 def _internal_forces_jvp(primals, tangents):
     model, params, x, v, tf, bf = primals
     d_model, d_params, dx, dv, _, _ = tangents
     out = _internal_forces(model, params, x, v, tf, bf)
-    # The hand-written transpose covers scalar parameters and a fixed model; anything else
-    # (derivatives with respect to the rest shape, per-element parameter arrays) is left to autodiff.
-    if (not all(_is_zero(t) for t in jax.tree_util.tree_leaves(d_model, is_leaf=_is_zero))
-            or any(jnp.ndim(p) for p in jax.tree_util.tree_leaves(params))):
+    if _needs_autodiff(d_model, params):
         inst = lambda p, t: jax.tree_util.tree_map(_instantiate, p, t, is_leaf=_is_zero)
         return out, jax.jvp(lambda m, p, x, v: _forces_of_state(m, p, x, v), (model, params, x, v),
                             (inst(model, d_model), inst(params, d_params), inst(x, dx), inst(v, dv)))[1]
-    # Only the non-zero tangents are linear inputs (the transpose of a linear_call needs all of
-    # its linear inputs to be unknowns); which ones they are is static.
-    names = tuple(k for k in PARAM_FIELDS if not _is_zero(getattr(d_params, k)))
-    lin = (None if _is_zero(dx) else dx, None if _is_zero(dv) else dv, {k: getattr(d_params, k) for k in names})
-    structure = (lin[0] is not None, lin[1] is not None, names)
-    if not (structure[0] or structure[1] or names):
+    lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, "x": dx, "v": dv})
+    if not lin:
         return out, tuple(jnp.zeros_like(o) for o in out)
-    return out, linear(_forces_tangent, partial(_forces_transpose, lin_structure=structure), (model, params, x, v),
-                       lin)
+    return out, linear(_forces_tangent, partial(_forces_transpose, names=tuple(lin)), (model, params, x, v), lin)
 
 
 def element_energies(mesh, params, x, area_scaling: str = "sqrt"):

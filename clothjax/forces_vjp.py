@@ -1,4 +1,5 @@
-"""The internal forces' reverse-mode derivative, written out by hand.
+"""The reverse-mode derivatives of the internal forces and of the projected element product,
+written out by hand (the product's in :func:`triangle_product_vjp` and :func:`bend_product_vjp`).
 
 :func:`clothjax.forces.element_terms` takes the elastic forces f_e(x) (stretch, shear, bend) and
 the damping forces f_d(x, v) (their damping, drag) from one function. Reverse mode needs, for
@@ -138,8 +139,9 @@ def triangle_force_vjp(layout, duv_inv, area, area_scaling, params, x, v, lam, n
     return g[:, :3], g[:, 3:], grads
 
 
-def bend_force_vjp(layout, params, x, v, lam, nu):
-    """:func:`triangle_force_vjp` for the bend force and its damping.
+class _BendGeometry:
+    """∇θ of bend quads at ``X (4, 3, *batch)`` in closed form, and its derivative along a
+    vertex field (:meth:`hessian_product`).
 
     With e = x_e1 − x_e0, d_k = x_pk − x_e0, n_0 = e × d_0, n_1 = d_1 × e, a_k = n_k/‖n_k‖²,
     ℓ = ‖e‖ and t_k = d_k·ê (:mod:`clothjax.forces`), ∇θ_v = α_v a_0 + β_v a_1 with
@@ -150,48 +152,155 @@ def bend_force_vjp(layout, params, x, v, lam, nu):
         dℓ = ê·de,  dt_k = dd_k·ê + d_k·(de − ê dℓ)/ℓ,
 
     with de = W_e1 − W_e0 and dd_k = W_pk − W_e0: that is H_θ W, since H_θ is symmetric."""
+
+    def __init__(self, X, one):
+        dot, cross = vec3.dot, vec3.cross
+        self.one = one
+        X0, X1, X2, X3 = vec3.parts(X)
+        self.e, self.d0, self.d1 = X1 - X0, X2 - X0, X3 - X0
+        self.n0, self.n1 = cross(self.e, self.d0), cross(self.d1, self.e)
+        self.q0, self.q1 = dot(self.n0, self.n0), dot(self.n1, self.n1)
+        l = vec3.norm(self.e)
+        self.eh = keep(self.e / l, one)
+        self.a0, self.a1 = keep(self.n0 / self.q0, one), keep(self.n1 / self.q1, one)
+        t0, t1 = keep(dot(self.d0, self.eh), one), keep(dot(self.d1, self.eh), one)
+        self.l = l = keep(l, one)
+        self.alpha, self.beta = (l - t0, t0, -l, None), (l - t1, t1, None, -l)
+        self.grad = [keep(r, one) for r in self._combine(self.alpha, self.beta, self.a0, self.a1)]
+
+    @staticmethod
+    def _combine(al, be, A0, A1):
+        """Rows al_v A0 + be_v A1 (``None``: a zero weight)."""
+        return [(0.0 if a_v is None else a_v * A0) + (0.0 if b_v is None else b_v * A1) for a_v, b_v in zip(al, be)]
+
+    def contract(self, A):
+        """∇θ·A for a vertex field ``A (4, 3, *batch)``."""
+        return sum(vec3.dot(r, Ai) for r, Ai in zip(self.grad, vec3.parts(A)))
+
+    def hessian_product(self, W):
+        """H_θ W as rows ``(3, *batch)`` for the 4 vertex rows ``W``."""
+        dot, cross, one = vec3.dot, vec3.cross, self.one
+        e, d0, d1, eh, l = self.e, self.d0, self.d1, self.eh, self.l
+        de, dd0, dd1 = keep(W[1] - W[0], one), keep(W[2] - W[0], one), keep(W[3] - W[0], one)
+        dn0, dn1 = cross(de, d0) + cross(e, dd0), cross(dd1, e) + cross(d1, de)
+        da0 = keep((dn0 - 2.0 * self.a0 * dot(self.n0, dn0)) / self.q0, one)
+        da1 = keep((dn1 - 2.0 * self.a1 * dot(self.n1, dn1)) / self.q1, one)
+        dl = keep(dot(eh, de), one)
+        de_hat = (de - eh * dl) / l
+        dt0, dt1 = keep(dot(dd0, eh) + dot(d0, de_hat), one), keep(dot(dd1, eh) + dot(d1, de_hat), one)
+        dalpha, dbeta = (dl - dt0, dt0, -dl, None), (dl - dt1, dt1, None, -dl)
+        return [p + q for p, q in zip(self._combine(dalpha, dbeta, self.a0, self.a1),
+                                      self._combine(self.alpha, self.beta, da0, da1))]
+
+
+def bend_force_vjp(layout, params, x, v, lam, nu):
+    """:func:`triangle_force_vjp` for the bend force and its damping (H_θ by
+    :class:`_BendGeometry`)."""
     from .bend import dihedral_angle
 
     n = x.shape[0]
     X, V, La, Nu = (lay.gather(layout, a) for a in (x, v, lam, nu))
     valid = layout.valid if layout.is_stencil else None
     one = runtime_one(x)
-    dot, cross = vec3.dot, vec3.cross
-    X0, X1, X2, X3 = vec3.parts(X)
-    e, d0, d1 = X1 - X0, X2 - X0, X3 - X0
-    n0, n1 = cross(e, d0), cross(d1, e)
-    q0, q1 = dot(n0, n0), dot(n1, n1)
-    l = vec3.norm(e)
-    eh = keep(e / l, one)
-    a0, a1 = keep(n0 / q0, one), keep(n1 / q1, one)
-    t0, t1 = keep(dot(d0, eh), one), keep(dot(d1, eh), one)
-    l = keep(l, one)
-    alpha, beta = (l - t0, t0, -l, None), (l - t1, t1, None, -l)
-
-    def combine(al, be, A0, A1):
-        rows = []
-        for a_v, b_v in zip(al, be):
-            r = (0.0 if a_v is None else a_v * A0) + (0.0 if b_v is None else b_v * A1)
-            rows.append(r)
-        return rows
-
-    grad = [keep(r, one) for r in combine(alpha, beta, a0, a1)]
+    geo = _BendGeometry(X, one)
     theta = keep(dihedral_angle(X), one)
-    contract = lambda rows, A: sum(dot(r, Ai) for r, Ai in zip(rows, vec3.parts(A)))
-    L_b, N_b, thd = (keep(contract(grad, a), one) for a in (La, Nu, V))
+    L_b, N_b, thd = (keep(geo.contract(a), one) for a in (La, Nu, V))
     kb, db = params.k_bend, params.d_bend
     c_la, c_v, c_nu = kb * theta, db * N_b, db * thd
     W = [c_la * Li + c_v * Vi + c_nu * Ni for Li, Vi, Ni in zip(vec3.parts(La), vec3.parts(V), vec3.parts(Nu))]
-    de, dd0, dd1 = keep(W[1] - W[0], one), keep(W[2] - W[0], one), keep(W[3] - W[0], one)
-    dn0, dn1 = cross(de, d0) + cross(e, dd0), cross(dd1, e) + cross(d1, de)
-    da0 = keep((dn0 - 2.0 * a0 * dot(n0, dn0)) / q0, one)
-    da1 = keep((dn1 - 2.0 * a1 * dot(n1, dn1)) / q1, one)
-    dl = keep(dot(eh, de), one)
-    de_hat = (de - eh * dl) / l
-    dt0, dt1 = keep(dot(dd0, eh) + dot(d0, de_hat), one), keep(dot(dd1, eh) + dot(d1, de_hat), one)
-    dalpha, dbeta = (dl - dt0, dt0, -dl, None), (dl - dt1, dt1, None, -dl)
-    HW = [p + q for p, q in zip(combine(dalpha, dbeta, a0, a1), combine(alpha, beta, da0, da1))]
-    rows = [_masked(jnp.concatenate([-(kb * L_b) * g - hw, -(db * N_b) * g]), valid) for g, hw in zip(grad, HW)]
+    HW = geo.hessian_product(W)
+    rows = [_masked(jnp.concatenate([-(kb * L_b) * g - hw, -(db * N_b) * g]), valid) for g, hw in zip(geo.grad, HW)]
     g = lay.scatter_rows(layout, rows, n)
     tot = lambda a: jnp.sum(_masked(a, valid))
     return g[:, :3], g[:, 3:], dict(k_bend=-tot(theta * L_b), d_bend=-tot(thd * N_b))
+
+
+def triangle_product_vjp(layout, duv_inv, area, area_scaling, params, k_weight, d_weight, x, u, lam):
+    """The gradient of φ = λᵀ M u with respect to x ``(n, 3)``, the parameters and the weights
+    (a dict), for the projected element matrices M = k_weight·(−∂f/∂x) + d_weight·(−∂f/∂v) of
+    stretch, shear, their damping and drag (:func:`clothjax.forces.element_product`).
+
+    Per triangle, with P = ŵ_u·λ̄_u, Q = ŵ_u·ū_u, R = λ̄_u·ū_u and the projected stretch
+    curvature κ_u = s² max(1 − b_u/‖w_u‖, 0),
+
+        λ̄_uᵀ M_u ū_u = c_o P Q + c_e R,   c_o = k_w k_st (s² − κ_u) + d_w d_st s²,   c_e = k_w k_st κ_u,
+        ∂/∂w_u = k_w k_st (R − P Q) ∂κ_u/∂w_u + c_o [Q (λ̄_u − ŵ_u P) + P (ū_u − ŵ_u Q)]/‖w_u‖,
+        ∂κ_u/∂w_u = s² b_u ŵ_u/‖w_u‖² in tension (0 in compression);
+
+    shear c_g (g·Λ)(g·U) with g·Λ = s(w_v·λ̄_u + w_u·λ̄_v) gives ∂/∂w_u = c_g s [(g·U) λ̄_v + (g·Λ) ū_v];
+    drag c_d (n̂·ΣΛ)(n̂·ΣU) is carried through n̂ as in :func:`triangle_force_vjp`."""
+    n = x.shape[0]
+    X, U, La = (lay.gather(layout, a) for a in (x, u, lam))
+    cu, cv = uv_weights(duv_inv)
+    s = area_factor(area, area_scaling)
+    s2 = s * s
+    one = runtime_one(x)
+    w_u, w_v, ub_u, ub_v, lb_u, lb_v = (keep(_reduce(c, A), one) for c, A in ((cu, X), (cv, X), (cu, U), (cv, U),
+                                                                            (cu, La), (cv, La)))
+    dot = vec3.dot
+    kw, dw = k_weight, d_weight
+    kst, dst, ksh, dsh = params.k_stretch, params.d_stretch, params.k_shear, params.d_shear
+    GL = keep(s * (dot(w_v, lb_u) + dot(w_u, lb_v)), one)
+    GU = keep(s * (dot(w_v, ub_u) + dot(w_u, ub_v)), one)
+    c_g = kw * ksh + dw * dsh
+
+    def stretch(w, ub, lb, b):
+        l = vec3.norm(w)
+        h = keep(w / l, one)
+        P, Q, R = keep(dot(h, lb), one), keep(dot(h, ub), one), keep(dot(lb, ub), one)
+        tension = l > b
+        kappa = jnp.where(tension, s2 * (1.0 - b / l), 0.0)
+        c_o = kw * kst * (s2 - kappa) + dw * dst * s2
+        dkappa_dl = jnp.where(tension, s2 * b / (l * l), 0.0)     # ∂κ/∂w = (∂κ/∂l) ŵ
+        grad_w = (kw * kst * (R - P * Q) * dkappa_dl) * h + (c_o / l) * (Q * (lb - h * P) + P * (ub - h * Q))
+        # φ's parts: k_st [(s² − κ) PQ + κ R], d_st s² PQ; ∂κ/∂b = −s²/l in tension.
+        return (grad_w, (s2 - kappa) * P * Q + kappa * R, s2 * P * Q,
+                kw * kst * (R - P * Q) * jnp.where(tension, -s2 / l, 0.0))
+
+    gw_u, k_u, d_u, b_u = stretch(w_u, ub_u, lb_u, params.b_u)
+    gw_v, k_v, d_v, b_v = stretch(w_v, ub_v, lb_v, params.b_v)
+    A_u = keep(gw_u + (c_g * s) * (GU * lb_v + GL * ub_v), one)
+    A_v = keep(gw_v + (c_g * s) * (GU * lb_u + GL * ub_u), one)
+
+    X0, X1, X2 = vec3.parts(X)
+    e1, e2 = X1 - X0, X2 - X0
+    nrm = vec3.cross(e1, e2)
+    ln = vec3.norm(nrm)
+    nh = keep(nrm / ln, one)
+    usum, lsum = sum(vec3.parts(U)), sum(vec3.parts(La))
+    pu, pl = keep(dot(nh, usum), one), keep(dot(nh, lsum), one)
+    c_d = dw * params.k_drag * area / 9.0
+    g_nh = c_d * (pu * lsum + pl * usum)
+    g_n = (g_nh - nh * dot(nh, g_nh)) / ln
+    xd1, xd2 = keep(vec3.cross(e2, g_n), one), keep(vec3.cross(g_n, e1), one)
+    xd = (-(xd1 + xd2), xd1, xd2)
+
+    cus, cvs = vec3.parts(cu), vec3.parts(cv)
+    valid = layout.valid if layout.is_stencil else None
+    rows = [_masked(xd[i] + cus[i] * A_u + cvs[i] * A_v, valid) for i in range(3)]
+    gx = lay.scatter_rows(layout, rows, n)
+    tot = lambda a: jnp.sum(_masked(a, valid))
+    gg, drag = tot(GL * GU), tot(area / 9.0 * pu * pl)
+    st_k, st_d = tot(k_u + k_v), tot(d_u + d_v)
+    grads = dict(k_stretch=kw * st_k, d_stretch=dw * st_d, k_shear=kw * gg, d_shear=dw * gg,
+                 k_drag=dw * drag, b_u=tot(b_u), b_v=tot(b_v),
+                 k_weight=kst * st_k + ksh * gg, d_weight=dst * st_d + dsh * gg + params.k_drag * drag)
+    return gx, grads
+
+
+def bend_product_vjp(layout, params, k_weight, d_weight, x, u, lam):
+    """:func:`triangle_product_vjp` for the projected bend matrices c_g ∇θ∇θᵀ, c_g = k_w k_b + d_w d_b:
+    ∂(c_g (∇θ·Λ)(∇θ·U))/∂x = c_g H_θ [(∇θ·U) Λ + (∇θ·Λ) U]."""
+    n = x.shape[0]
+    X, U, La = (lay.gather(layout, a) for a in (x, u, lam))
+    valid = layout.valid if layout.is_stencil else None
+    one = runtime_one(x)
+    geo = _BendGeometry(X, one)
+    GL, GU = keep(geo.contract(La), one), keep(geo.contract(U), one)
+    c_g = k_weight * params.k_bend + d_weight * params.d_bend
+    W = [(c_g * GU) * Li + (c_g * GL) * Ui for Li, Ui in zip(vec3.parts(La), vec3.parts(U))]
+    rows = [_masked(r, valid) for r in geo.hessian_product(W)]
+    gx = lay.scatter_rows(layout, rows, n)
+    gg = jnp.sum(_masked(GL * GU, valid))
+    return gx, dict(k_bend=k_weight * gg, d_bend=d_weight * gg, k_weight=params.k_bend * gg,
+                    d_weight=params.d_bend * gg)

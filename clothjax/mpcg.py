@@ -54,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.ad_checkpoint import checkpoint_name
+from jax.custom_derivatives import SymbolicZero
 
 from . import vec3
 from .coarse import CoarseSpace, coarse_correction, coarse_factor
@@ -299,10 +300,39 @@ def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre,
     return z + y, info, carry
 
 
-@_solve.defjvp
+def _is_zero(t):
+    return isinstance(t, SymbolicZero)
+
+
+def _dense(t, like):
+    """A symbolic zero tangent as zeros of ``like``'s shape (``None`` stays ``None``)."""
+    return jnp.zeros_like(like) if _is_zero(t) and like is not None else t
+
+
+def _product_tangent(product_fn, args, d_args, u):
+    """dA·u, the tangent of ``product_fn(args, u)`` along ``d_args``, taken over the leaves that
+    have a tangent only: the others enter as constants, so that a product with its own derivative
+    rule sees their tangents as symbolic zeros (:func:`clothjax.forces.projected_product`)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    d_leaves = jax.tree_util.tree_leaves(d_args, is_leaf=_is_zero)
+    live = [i for i, t in enumerate(d_leaves) if not _is_zero(t)]
+
+    def f(*vals):
+        full = list(leaves)
+        for i, val in zip(live, vals):
+            full[i] = val
+        return product_fn(jax.tree_util.tree_unflatten(tree, full), u.T).T
+
+    if not live:
+        return jnp.zeros_like(u)
+    return jax.jvp(f, tuple(leaves[i] for i in live), tuple(d_leaves[i] for i in live))[1]
+
+
+@partial(_solve.defjvp, symbolic_zeros=True)
 def _solve_jvp(offsets, options, product_fn, primals, tangents):
     cols, diag_k, blocks, B, b, z, S9, pre, guess, product_args, carry, shift = primals
     _, _, d_blocks, _, db, dz, _, _, _, d_product_args, d_carry, d_shift = tangents
+    db, dz, d_shift, d_carry = _dense(db, b), _dense(dz, z), _dense(d_shift, shift), _dense(d_carry, carry)
     dv, info, carry = _solve(offsets, options, product_fn, *primals)
     # Named so that a rematerialising caller can keep Δv instead of re-running the CG.
     dv = checkpoint_name(dv, SOLUTION_NAME)
@@ -315,11 +345,11 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     # for both terms (with the shift s formed outside the solve, b − A s would need its own).
     u, du = (dv, dz) if shift is None else (dv + shift, dz + d_shift)
     if product_fn is None:
-        dA_dv = matvec_cols(cols, offsets, d_blocks, u)
+        dA_dv = matvec_cols(cols, offsets, _dense(d_blocks, blocks), u)
     else:
         # dA·Δv from the matrix-free product's own tangent: cheaper than the tangent of the
         # assembled blocks, and its transpose never touches the block assembly.
-        dA_dv = jax.jvp(lambda a: product_fn(a, u.T).T, (product_args,), (d_product_args,))[1]
+        dA_dv = _product_tangent(product_fn, product_args, d_product_args, u)
     t_rhs = _filter_rhs(S9, db - A(du) - dA_dv, pre[4])
 
     def run(o, r, start):

@@ -12,8 +12,8 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from .colliders import nearest_contact
-from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, stiffness_product, triangle_blocks,
-                     vertex_masses)
+from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, projected_product, stiffness_product,
+                     triangle_blocks, vertex_masses)
 from .integrators import INTEGRATORS, U_IS_C_TIMES_V, coefficients
 from .model import ClothModel, Control, State
 from .mpcg import DERIVATIVE_PRECISIONS, filtered_solve
@@ -188,6 +188,12 @@ def _system_product(jacobian, args, u):
                                             d_weight=d_weight, jacobian=jacobian)
 
 
+def _projected_system_product(args, u):
+    """:func:`_system_product` of the projected Jacobian, through :func:`clothjax.forces.projected_product`."""
+    model, m, params, k_weight, d_weight, x, tf, bf = args
+    return m[:, None] * u + projected_product(model, params, k_weight, d_weight, x, tf, bf, u)
+
+
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _apply_system(offsets, product_fn, cols, blocks, product_args, u):
     """A u for component rows ``u (3, n)`` from the assembled blocks (one block product); its
@@ -232,7 +238,11 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
                       bend_blocks(terms.bend, params, b, a, jacobian=jac), TL, BL)
     # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
     # from it instead of differentiating the block assembly.
-    product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
+    if jac == "projected":
+        # With its own derivative rule: reverse mode by a hand-written gradient (clothjax.forces_vjp).
+        product = (_projected_system_product, (model, m, params, b, a, x, terms.tri, terms.bend))
+    else:
+        product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
     if cfg.integrator in U_IS_C_TIMES_V:
         # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
         # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one

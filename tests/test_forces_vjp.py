@@ -19,8 +19,8 @@ PARAMS = cj.ClothParams(k_stretch=100.0, k_shear=10.0, k_bend=1e-3, d_stretch=20
                         d_bend=2e-4, k_drag=0.3, b_u=1.01, b_v=0.98)
 
 
-def _scene(permute, area_scaling="sqrt"):
-    mesh, x = perturbed_grid(4, 3, permute=permute)
+def _scene(permute, area_scaling="sqrt", size=(4, 3)):
+    mesh, x = perturbed_grid(*size, permute=permute)
     model = cj.make_model(mesh, area_scaling=area_scaling)
     assert model.tri_layout.is_stencil == (not permute)
     rng = np.random.default_rng(3)
@@ -81,7 +81,7 @@ def test_reverse_mode_is_the_transpose_of_forward_mode_and_matches_differences(p
 
 
 def test_vmapped_gradients_equal_one_at_a_time():
-    model, x, v, rng = _scene(False)
+    model, x, v, rng = _scene(False, size=(2, 2))
     w = jnp.asarray(rng.standard_normal(x.shape))
 
     def loss(k_bend, x):
@@ -90,9 +90,10 @@ def test_vmapped_gradients_equal_one_at_a_time():
 
     kb = jnp.array([1e-3, 3e-3])
     xs = jnp.stack([x, x + 0.01 * w])
-    got = jax.vmap(jax.grad(loss, argnums=(0, 1)))(kb, xs)
+    got = jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1))))(kb, xs)
+    one = jax.jit(jax.grad(loss, argnums=(0, 1)))
     for i in range(2):
-        want = jax.grad(loss, argnums=(0, 1))(kb[i], xs[i])
+        want = one(kb[i], xs[i])
         np.testing.assert_allclose(got[0][i], want[0], rtol=1e-12)
         np.testing.assert_allclose(got[1][i], want[1], rtol=1e-12, atol=1e-14)
 
@@ -111,3 +112,65 @@ def test_rest_shape_derivatives_fall_back_to_autodiff():
     area = model.tri_area
     np.testing.assert_allclose(jax.grad(loss)(area), jax.grad(lambda a: loss(a, True))(area), rtol=1e-10,
                                atol=1e-12)
+
+
+def _product(model, ref=False):
+    """Σ_e M_e u_e of the projected Jacobian as a function of (params, weights, x, u)."""
+    def f(p, kw, dw, x, u):
+        tf, bf = forces._factors(model, p, x, False)
+        fn = forces.projected_product.fun if ref else forces.projected_product
+        return fn(model, p, kw, dw, x, tf, bf, u)
+    return f
+
+
+@pytest.mark.parametrize("permute", [False, True])
+def test_projected_product_reverse_mode_equals_autodiff(permute):
+    # The hand-written gradient of λᵀ M u (with respect to the parameters, both weights, x and u)
+    # against JAX's reverse mode of the product code. b_u < 1 puts some triangles in tension
+    # and some in compression, so both branches of the clamped stretch curvature are used.
+    model, x, v, rng = _scene(permute)
+    p = PARAMS.replace(b_u=0.99, b_v=0.99)
+    u, lam = (jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+    args = (p, jnp.asarray(2.5e-5), jnp.asarray(5e-3), x, u)
+    got = jax.vjp(_product(model), *args)[1](lam)
+    want = jax.vjp(_product(model, ref=True), *args)[1](lam)
+    for name in PARAM_FIELDS:
+        np.testing.assert_allclose(getattr(got[0], name), getattr(want[0], name), rtol=1e-10, atol=1e-14,
+                                   err_msg=name)
+    for k in (1, 2, 3, 4):
+        scale = float(jnp.max(jnp.abs(want[k])))
+        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-11 * scale, err_msg=str(k))
+    # Forward mode (autodiff of the product) is its transpose.
+    t = (jax.tree_util.tree_map(lambda a: 0.7 * a, p), jnp.asarray(1e-5), jnp.asarray(2e-3),
+         jnp.asarray(rng.standard_normal(x.shape)), jnp.asarray(rng.standard_normal(x.shape)))
+    Jt = jax.jvp(_product(model), args, t)[1]
+    rhs = (sum(float(jnp.sum(getattr(got[0], k) * getattr(t[0], k))) for k in PARAM_FIELDS)
+           + sum(float(jnp.sum(g * d)) for g, d in zip(got[1:], t[1:])))
+    assert abs(float(jnp.sum(lam * Jt)) - rhs) <= 1e-10 * abs(rhs)
+
+
+def test_second_derivatives_through_the_custom_rules():
+    # jacfwd of jacfwd and grad of a jvp go through the linear maps' extended derivative rules
+    # (a 2 × 2 cloth: this is compile-bound).
+    model, x, v, rng = _scene(False, size=(2, 2))
+    w = jnp.asarray(rng.standard_normal(x.shape))
+    u = jnp.asarray(rng.standard_normal(x.shape))
+
+    def scalar(ref):
+        def s(k_bend, x):
+            p = PARAMS.replace(k_bend=k_bend)
+            f = (_reference if ref else _forces)(model)(p, x, v)[0]
+            y = _product(model, ref)(p, jnp.asarray(2.5e-5), jnp.asarray(5e-3), x, u)
+            return jnp.sum(w * f) + jnp.sum(w * y)
+        return s
+
+    kb = jnp.asarray(1e-3)
+    for ref in (False, True):
+        s = scalar(ref)
+        ff = jax.jit(jax.jacfwd(jax.jacfwd(s, argnums=1), argnums=0))(kb, x)
+        rf = jax.jit(jax.grad(lambda k, x: jax.jvp(lambda y: s(k, y), (x,), (w,))[1], argnums=(0, 1)))(kb, x)
+        if ref:
+            np.testing.assert_allclose(ff_c, ff, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(rf_c[0], rf[0], rtol=1e-9)
+            np.testing.assert_allclose(rf_c[1], rf[1], rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(rf[1]))))
+        ff_c, rf_c = ff, rf
