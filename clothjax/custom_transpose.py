@@ -36,22 +36,24 @@ def linear(fun, fun_transpose, residuals, linear_args):
 
 def _batch_linear_call(args, dims, *, callee, transpose_thunk, num_callee_consts, num_res):
     size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
-    args = [jnp.moveaxis(a, d, 0) if d is not None else jnp.broadcast_to(a, (size,) + jnp.shape(a))
-            for a, d in zip(args, dims)]
-    consts, res, lin = args[:num_callee_consts], args[num_callee_consts:num_callee_consts + num_res], \
-        args[num_callee_consts + num_res:]
+    k = num_callee_consts + num_res
+    # Unbatched residuals stay unbatched (jacfwd's tangents share one primal state: broadcasting
+    # it would repeat every primal computation of the map per tangent); linear inputs are batched.
+    res = [a if d is None else jnp.moveaxis(a, d, 0) for a, d in zip(args[:k], dims[:k])]
+    res_axes = [None if d is None else 0 for d in dims[:k]]
+    lin = [jnp.broadcast_to(a, (size,) + jnp.shape(a)) if d is None else jnp.moveaxis(a, d, 0)
+           for a, d in zip(args[k:], dims[k:])]
     t_jaxpr, t_consts = transpose_thunk()
     run = lambda jaxpr, *a: core.jaxpr_as_fun(jaxpr)(*a)
 
     def fun(r, l):
-        c, r = r
-        return jax.vmap(lambda c, r, l: run(callee, *c, *r, *l))(c, r, l)
+        return jax.vmap(lambda r, l: run(callee, *r, *l), in_axes=(res_axes, 0))(r, l)
 
     def fun_t(r, ct):
-        _, r = r
-        return jax.vmap(lambda r, ct: run(t_jaxpr, *t_consts, *r, *ct))(r, ct)
+        return jax.vmap(lambda r, ct: run(t_jaxpr, *t_consts, *r[num_callee_consts:], *ct),
+                        in_axes=(res_axes, 0))(r, ct)
 
-    out = linear_call(fun, fun_t, (consts, res), lin)
+    out = linear_call(fun, fun_t, res, lin)
     return out, [0] * len(out)
 
 
