@@ -15,6 +15,9 @@ such as ``jacfwd(jacfwd(...))`` or ``grad`` of a ``jvp``):
 
 the second term by autodiff of the map itself; and JAX's transpose rule, which requires every
 linear input to be an unknown, to linear inputs that are known constants (zero tangents there).
+
+These rules are registered on JAX's own ``linear_call`` primitive through ``jax._src``, which is
+why ``pyproject.toml`` pins jax to 0.10.2; ``tests/test_forces_vjp.py`` exercises each of them.
 """
 
 from __future__ import annotations
