@@ -25,10 +25,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax._src.custom_derivatives import linear_call_p
-from jax.custom_derivatives import linear_call
+from jax.custom_derivatives import SymbolicZero, linear_call
 from jax.extend import core
 from jax._src import core as jax_core
 from jax._src.interpreters import ad, batching
+
+
+def is_symbolic_zero(t) -> bool:
+    """Whether a tangent given to a ``symbolic_zeros=True`` derivative rule is a symbolic zero."""
+    return isinstance(t, SymbolicZero)
 
 
 def linear(fun, fun_transpose, residuals, linear_args):

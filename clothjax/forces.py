@@ -76,12 +76,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float
 
 from . import layout as lay
 from . import vec3
 from .bend import dihedral_angle
+from .custom_transpose import is_symbolic_zero as _is_zero
 from .custom_transpose import linear
 from .materialise import keep, runtime_one
 from .params import PARAM_FIELDS
@@ -436,7 +436,7 @@ def _product_transpose(res, ct, names):
             tf, bf = _factors(model, params, x, False)
             out[k] = projected_product.fun(model, params, k_weight, d_weight, x, tf, bf, ct)
         elif k in ("x", "k_weight", "d_weight"):
-            out[k] = jnp.asarray(grads[k]).astype(res[("k_weight", "d_weight", "x").index(k) + 2].dtype)
+            out[k] = jnp.asarray(grads[k]).astype(dict(x=x, k_weight=k_weight, d_weight=d_weight)[k].dtype)
         else:
             out[k] = jnp.asarray(grads.get(k, 0.0)).astype(getattr(params, k).dtype)
     return out
@@ -448,10 +448,9 @@ def _projected_product_jvp(primals, tangents):
     d_model, d_params, d_kw, d_dw, dx, _, _, du = tangents
     out = projected_product(*primals)
     if _needs_autodiff(d_model, params):
-        inst = lambda p, t: jax.tree_util.tree_map(_instantiate, p, t, is_leaf=_is_zero)
         f = lambda m, p, kw, dw, x, u: _product_of_state(m, p, kw, dw, x, u)
         primal_args = (model, params, k_weight, d_weight, x, u)
-        return out, jax.jvp(f, primal_args, tuple(inst(p, t) for p, t in zip(
+        return out, jax.jvp(f, primal_args, tuple(_instantiate_tree(p, t) for p, t in zip(
             primal_args, (d_model, d_params, d_kw, d_dw, dx, du))))[1]
     lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, "k_weight": d_kw, "d_weight": d_dw,
                  "x": dx, "u": du})
@@ -603,10 +602,6 @@ def _forces_transpose(res, cts, names):
             for k in names}
 
 
-def _is_zero(t):
-    return isinstance(t, SymbolicZero)
-
-
 def _instantiate(p, t):
     """A tangent for primal ``p``: ``t``, or zeros (float0 for integer and boolean arrays)."""
     if not _is_zero(t):
@@ -614,6 +609,11 @@ def _instantiate(p, t):
     if jnp.issubdtype(jnp.result_type(p), jnp.inexact):
         return jnp.zeros_like(p)
     return np.zeros(jnp.shape(p), jax.dtypes.float0)
+
+
+def _instantiate_tree(p, t):
+    """:func:`_instantiate` over a pytree of primals ``p`` and tangents ``t``."""
+    return jax.tree_util.tree_map(_instantiate, p, t, is_leaf=_is_zero)
 
 
 def _needs_autodiff(d_model, params):
@@ -629,9 +629,8 @@ def _internal_forces_jvp(primals, tangents):
     d_model, d_params, dx, dv, _, _ = tangents
     out = _internal_forces(model, params, x, v, tf, bf)
     if _needs_autodiff(d_model, params):
-        inst = lambda p, t: jax.tree_util.tree_map(_instantiate, p, t, is_leaf=_is_zero)
         return out, jax.jvp(lambda m, p, x, v: _forces_of_state(m, p, x, v), (model, params, x, v),
-                            (inst(model, d_model), inst(params, d_params), inst(x, dx), inst(v, dv)))[1]
+                            tuple(_instantiate_tree(p, t) for p, t in zip((model, params, x, v), (d_model, d_params, dx, dv))))[1]
     lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, "x": dx, "v": dv})
     if not lin:
         return out, tuple(jnp.zeros_like(o) for o in out)

@@ -54,10 +54,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.ad_checkpoint import checkpoint_name
-from jax.custom_derivatives import SymbolicZero
 
 from . import vec3
 from .coarse import CoarseSpace, coarse_correction, coarse_factor
+from .custom_transpose import is_symbolic_zero as _is_zero
 from .sparse import diagonal_blocks, matvec_cols, shifted
 
 
@@ -298,10 +298,6 @@ def _solve(offsets, options, product_fn, cols, diag_k, blocks, B, b, z, S9, pre,
     else:
         y, info = pcg(op, rhs, precond, filt(guess - z), tol=tol, max_iter=max_iter)
     return z + y, info, carry
-
-
-def _is_zero(t):
-    return isinstance(t, SymbolicZero)
 
 
 def _dense(t, like):
