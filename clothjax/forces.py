@@ -83,6 +83,7 @@ from . import vec3
 from .bend import dihedral_angle
 from .custom_transpose import is_symbolic_zero as _is_zero
 from .custom_transpose import linear
+from .forces_vjp import bend_force_vjp, bend_product_vjp, triangle_force_vjp, triangle_product_vjp
 from .materialise import keep, runtime_one
 from .params import PARAM_FIELDS
 from .stretch_shear import area_factor, conditions, deformation, uv_weights
@@ -421,8 +422,6 @@ def _product_tangent(res, lin):
 
 
 def _product_transpose(res, ct, names):
-    from .forces_vjp import bend_product_vjp, triangle_product_vjp
-
     model, params, k_weight, d_weight, x, u = res
     TL, BL = model.tri_layout, model.bend_layout
     gx_t, g_t = triangle_product_vjp(TL, model.tri_duv_inv, model.tri_area, model.area_scaling, params,
@@ -433,8 +432,7 @@ def _product_transpose(res, ct, names):
     out = {}
     for k in names:
         if k == "u":   # M is symmetric: ∂(λᵀ M u)/∂u = M λ.
-            tf, bf = _factors(model, params, x, False)
-            out[k] = projected_product.fun(model, params, k_weight, d_weight, x, tf, bf, ct)
+            out[k] = _product_of_state(model, params, k_weight, d_weight, x, ct)
         elif k in ("x", "k_weight", "d_weight"):
             out[k] = jnp.asarray(grads[k]).astype(dict(x=x, k_weight=k_weight, d_weight=d_weight)[k].dtype)
         else:
@@ -446,18 +444,9 @@ def _product_transpose(res, ct, names):
 def _projected_product_jvp(primals, tangents):
     model, params, k_weight, d_weight, x, tf, bf, u = primals
     d_model, d_params, d_kw, d_dw, dx, _, _, du = tangents
-    out = projected_product(*primals)
-    if _needs_autodiff(d_model, params):
-        f = lambda m, p, kw, dw, x, u: _product_of_state(m, p, kw, dw, x, u)
-        primal_args = (model, params, k_weight, d_weight, x, u)
-        return out, jax.jvp(f, primal_args, tuple(_instantiate_tree(p, t) for p, t in zip(
-            primal_args, (d_model, d_params, d_kw, d_dw, dx, du))))[1]
-    lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, "k_weight": d_kw, "d_weight": d_dw,
-                 "x": dx, "u": du})
-    if not lin:
-        return out, jnp.zeros_like(out)
-    return out, linear(_product_tangent, partial(_product_transpose, names=tuple(lin)),
-                       (model, params, k_weight, d_weight, x, u), lin)
+    return _linear_jvp(projected_product(*primals), _product_of_state, _product_tangent, _product_transpose,
+                       (model, params, k_weight, d_weight, x, u), (d_model, d_params, d_kw, d_dw, dx, du),
+                       dict(k_weight=d_kw, d_weight=d_dw, x=dx, u=du))
 
 
 def _contract(J, V):
@@ -589,8 +578,6 @@ def _forces_tangent(res, lin):
 
 
 def _forces_transpose(res, cts, names):
-    from .forces_vjp import bend_force_vjp, triangle_force_vjp
-
     model, params, x, v = res
     ct_elastic, ct_damp = cts
     TL, BL = model.tri_layout, model.bend_layout
@@ -623,18 +610,27 @@ def _needs_autodiff(d_model, params):
             or any(jnp.ndim(p) for p in jax.tree_util.tree_leaves(params)))
 
 
+def _linear_jvp(out, of_state, tangent, transpose, args, d_args, d_named):
+    """The derivative rule of a force-code function ``out = of_state(*args)`` (``args``: the
+    model, the parameters, then arrays) whose tangent is the linear map ``tangent(args, lin)``
+    with the hand-written transpose ``transpose(args, cts, names)``, ``lin`` being the non-zero
+    tangents by name: the parameters' by field, the arrays' as ``d_named`` names them. Autodiff
+    of ``of_state`` where a derivative falls outside the transposes (:func:`_needs_autodiff`)."""
+    d_model, d_params = d_args[:2]
+    if _needs_autodiff(d_model, args[1]):
+        return out, jax.jvp(of_state, args, tuple(_instantiate_tree(p, t) for p, t in zip(args, d_args)))[1]
+    lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, **d_named})
+    if not lin:
+        return out, jax.tree_util.tree_map(jnp.zeros_like, out)
+    return out, linear(tangent, partial(transpose, names=tuple(lin)), args, lin)
+
+
 @partial(_internal_forces.defjvp, symbolic_zeros=True)
 def _internal_forces_jvp(primals, tangents):
     model, params, x, v, tf, bf = primals
     d_model, d_params, dx, dv, _, _ = tangents
-    out = _internal_forces(model, params, x, v, tf, bf)
-    if _needs_autodiff(d_model, params):
-        return out, jax.jvp(lambda m, p, x, v: _forces_of_state(m, p, x, v), (model, params, x, v),
-                            tuple(_instantiate_tree(p, t) for p, t in zip((model, params, x, v), (d_model, d_params, dx, dv))))[1]
-    lin = _live({**{k: getattr(d_params, k) for k in PARAM_FIELDS}, "x": dx, "v": dv})
-    if not lin:
-        return out, tuple(jnp.zeros_like(o) for o in out)
-    return out, linear(_forces_tangent, partial(_forces_transpose, names=tuple(lin)), (model, params, x, v), lin)
+    return _linear_jvp(_internal_forces(*primals), _forces_of_state, _forces_tangent, _forces_transpose,
+                       (model, params, x, v), (d_model, d_params, dx, dv), dict(x=dx, v=dv))
 
 
 def element_energies(mesh, params, x, area_scaling: str = "sqrt"):

@@ -55,6 +55,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from . import layout as lay
+from .bend import dihedral_angle
 from .materialise import keep, runtime_one
 from . import vec3
 from .stretch_shear import area_factor, uv_weights
@@ -67,6 +68,25 @@ def _reduce(c, A):
 
 def _masked(a, valid):
     return a if valid is None else jnp.where(valid, a, 0.0)
+
+
+def _unit_normal(X):
+    """Edges e1 = x1 − x0, e2 = x2 − x0 of triangles ``X (3, 3, *batch)``, n̂ = n/‖n‖ with
+    n = e1 × e2, and ‖n‖."""
+    X0, X1, X2 = vec3.parts(X)
+    e1, e2 = X1 - X0, X2 - X0
+    nrm = vec3.cross(e1, e2)
+    ln = vec3.norm(nrm)
+    return e1, e2, nrm / ln, ln
+
+
+def _through_normal(e1, e2, nh, ln, g_nh, one):
+    """The vertex rows of ∂L/∂x for ∂L/∂n̂ = ``g_nh`` (from :func:`_unit_normal`'s values): with
+    g_n = (I − n̂n̂ᵀ) g_nh/‖n‖, ∂L/∂x1 = e2 × g_n, ∂L/∂x2 = g_n × e1, ∂L/∂x0 = −(both)."""
+    g_n = (g_nh - nh * vec3.dot(nh, g_nh)) / ln
+    # Each is read by several output entries: kept in memory (:mod:`clothjax.materialise`).
+    xd1, xd2 = keep(vec3.cross(e2, g_n), one), keep(vec3.cross(g_n, e1), one)
+    return -(xd1 + xd2), xd1, xd2
 
 
 def triangle_force_vjp(layout, duv_inv, area, area_scaling, params, x, v, lam, nu):
@@ -108,24 +128,16 @@ def triangle_force_vjp(layout, duv_inv, area, area_scaling, params, x, v, lam, n
     B_v = s * (dst * N_v * h_v + dsh * N_s * w_u)
 
     # Drag, through n̂ = n/‖n‖.
-    X0, X1, X2 = vec3.parts(X)
-    e1, e2 = X1 - X0, X2 - X0
-    nrm = vec3.cross(e1, e2)
-    ln = vec3.norm(nrm)
-    nh = nrm / ln
+    e1, e2, nh, ln = _unit_normal(X)
     vbar = sum(vec3.parts(V)) / 3.0
     nsum = sum(vec3.parts(Nu))
     c = params.k_drag * area / 3.0
     pv, pn = dot(nh, vbar), dot(nh, nsum)
     g_v = -(c * pn / 3.0) * nh
-    g_nh = -c * (pn * vbar + pv * nsum)
-    g_n = (g_nh - nh * dot(nh, g_nh)) / ln
-    xd1, xd2 = vec3.cross(e2, g_n), vec3.cross(g_n, e1)
-    xd = (-(xd1 + xd2), xd1, xd2)
+    xd = _through_normal(e1, e2, nh, ln, -c * (pn * vbar + pv * nsum), one)
     # Each of these is read by several of the 18 output entries per triangle: kept in memory,
     # not re-evaluated inside each entry's kernel (:mod:`clothjax.materialise`).
-    A_u, A_v, B_u, B_v, g_v, xd1, xd2 = (keep(a, one) for a in (A_u, A_v, B_u, B_v, g_v, xd1, xd2))
-    xd = (-(xd1 + xd2), xd1, xd2)
+    A_u, A_v, B_u, B_v, g_v = (keep(a, one) for a in (A_u, A_v, B_u, B_v, g_v))
 
     cus, cvs = vec3.parts(cu), vec3.parts(cv)
     valid = layout.valid if layout.is_stencil else None
@@ -196,8 +208,6 @@ class _BendGeometry:
 def bend_force_vjp(layout, params, x, v, lam, nu):
     """:func:`triangle_force_vjp` for the bend force and its damping (H_θ by
     :class:`_BendGeometry`)."""
-    from .bend import dihedral_angle
-
     n = x.shape[0]
     X, V, La, Nu = (lay.gather(layout, a) for a in (x, v, lam, nu))
     valid = layout.valid if layout.is_stencil else None
@@ -262,18 +272,12 @@ def triangle_product_vjp(layout, duv_inv, area, area_scaling, params, k_weight, 
     A_u = keep(gw_u + (c_g * s) * (GU * lb_v + GL * ub_v), one)
     A_v = keep(gw_v + (c_g * s) * (GU * lb_u + GL * ub_u), one)
 
-    X0, X1, X2 = vec3.parts(X)
-    e1, e2 = X1 - X0, X2 - X0
-    nrm = vec3.cross(e1, e2)
-    ln = vec3.norm(nrm)
-    nh = keep(nrm / ln, one)
+    e1, e2, nh, ln = _unit_normal(X)
+    nh = keep(nh, one)
     usum, lsum = sum(vec3.parts(U)), sum(vec3.parts(La))
     pu, pl = keep(dot(nh, usum), one), keep(dot(nh, lsum), one)
     c_d = dw * params.k_drag * area / 9.0
-    g_nh = c_d * (pu * lsum + pl * usum)
-    g_n = (g_nh - nh * dot(nh, g_nh)) / ln
-    xd1, xd2 = keep(vec3.cross(e2, g_n), one), keep(vec3.cross(g_n, e1), one)
-    xd = (-(xd1 + xd2), xd1, xd2)
+    xd = _through_normal(e1, e2, nh, ln, c_d * (pu * lsum + pl * usum), one)
 
     cus, cvs = vec3.parts(cu), vec3.parts(cv)
     valid = layout.valid if layout.is_stencil else None
