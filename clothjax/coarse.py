@@ -21,9 +21,10 @@ and the constraints hold exactly, as with block Jacobi alone.
 E is 3N × 3N (by default N ≈ n_vert/49, at most 81, and no coarse space on meshes of
 fewer than 2,000 vertices: :func:`default_aggregates`). It is assembled each solve by
 summing the filtered 3×3 blocks S_i A_ij S_j into aggregate pairs, and Cholesky-factored
-once per step: the forward solve and its tangent or cotangent solves share the factor. A direction that is
-constrained at every vertex of an aggregate (a pinned aggregate) has a zero coarse basis
-vector, so E is singular there: it is regularised on exactly those directions,
+once per step: the forward solve and its tangent or cotangent solves share the factor (the
+float32 CG of the derivative solves applies the inverse formed from it, :func:`coarse_inverse`).
+A direction that is constrained at every vertex of an aggregate (a pinned aggregate) has a
+zero coarse basis vector, so E is singular there: it is regularised on exactly those directions,
 E + s·(cnt·I − G_I)/cnt with G_I = Σ_{i∈I} S_i. That term is zero on aggregates without
 constraints, and on a fully constrained direction it only replaces E⁻¹ by a pseudo-inverse.
 On aggregates with some constrained vertices it makes E a little larger, which weakens
@@ -60,9 +61,10 @@ def default_aggregates(n_vertices: int) -> int:
     meshes of fewer than :data:`MIN_VERTICES` vertices.
 
     The coarse factorisation costs O(N³) per step and the correction a restriction and two
-    triangular solves per CG iteration. On hanging66 (4,489 vertices) 81 aggregates cut the
-    step's CG iterations 38 → 10 and the step's time by ~15 %; on a 16² cloth, which block
-    Jacobi solves in ~8 iterations, 4 aggregates made 32 vmapped rollouts 1.4× slower
+    triangular solves per CG iteration (one product with E⁻¹ in the float32 derivative
+    solves). On hanging66 (4,489 vertices) 81 aggregates cut the step's CG iterations
+    38 → 10 and the step's time by ~15 %; on a 16² cloth, which block Jacobi solves in ~8
+    iterations, 4 aggregates made 32 vmapped rollouts 1.4× slower
     (benchmarks/RESULTS.md)."""
     if n_vertices < MIN_VERTICES:
         return 0
@@ -179,7 +181,12 @@ def _restrict(space: CoarseSpace, r):
     tr, tc = _tile_grid(*space.tiles)
     m = r.shape[0]
     g = jnp.pad(r.reshape(m, rows, cols), ((0, 0), (0, tr * hr - rows), (0, tc * hc - cols)))
-    return g.reshape(m, tr, hr, tc, hc).sum(axis=(2, 4)).reshape(m, -1).T
+    # Sums of strided slices, not a reduction over the tile axes: XLA:CPU hands a reduction to
+    # a library kernel that, with the residual update fused into it, took 36 µs per float32
+    # restriction on hanging66 against 15 µs for these element-wise sums (CG-loop benchmark).
+    g = g.reshape(m, tr * hr, tc, hc)
+    g = sum(g[..., k] for k in range(hc)).reshape(m, tr, hr, tc)
+    return sum(g[:, :, k] for k in range(hr)).reshape(m, -1).T
 
 
 def _expand(space: CoarseSpace, c):
@@ -192,11 +199,13 @@ def _expand(space: CoarseSpace, c):
     return g[:, :rows, :cols].reshape(3, rows * cols)
 
 
-def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9: Float[Array, "3 3 n_vert"]):
+def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9: Float[Array, "3 3 n_vert"],
+                  at=None):
     """Cholesky factor of the regularised E ``(3N, 3N)`` and whether it is finite.
 
     ``filtered``: the blocks of Â = SAS + (I − S) (:func:`clothjax.mpcg.filtered_blocks`) in
-    the pattern ``space`` was built for; ``S9``: the filters as ``(3, 3, n)``.
+    the pattern ``space`` was built for; ``S9``: the filters as ``(3, 3, n)``; ``at``: the
+    vertices outside which S = I, or ``None``.
     """
     N = space.n_agg
     K, n = filtered.shape[0], filtered.shape[-1]
@@ -211,9 +220,16 @@ def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9
     # the same matrix rescaled, so the two combine into one block-diagonal term, R. s, the
     # mean positive diagonal entry of E − (cnt·I − G), needs only E's diagonal: each
     # aggregate's sum of the diagonal entries of the blocks that land on its diagonal block.
-    G = _restrict(space, S9.reshape(9, n)).reshape(N, 3, 3)
     cnt = space.count.astype(filtered.dtype)[:, None, None]
-    C = cnt * eye - G
+    if at is None:
+        C = cnt * eye - _restrict(space, S9.reshape(9, n)).reshape(N, 3, 3)
+    else:
+        # S_i = I outside ``at``, so C = Σ_{i∈I∩at} (I − S_i): a scatter of a few blocks instead
+        # of a sum over every vertex (on hanging66 that sum took ~0.5 ms of a step). A vertex
+        # listed twice counts once.
+        times = jnp.zeros(n, filtered.dtype).at[at].add(1.0)[at]
+        C = jax.ops.segment_sum(jnp.moveaxis(eye[:, :, None] - S9[:, :, at], -1, 0) / times[:, None, None],
+                                space.aggregate[at], num_segments=N)
     # Each stored block adds its diagonal entries to E's diagonal 0, 1 or 2 times.
     on_diag = space.pair == (space.aggregate * (N + 1))[None, :]
     times = jnp.where(space.mode == ADD_BOTH, 2.0, jnp.where(space.mode == ADD_NOTHING, 0.0, 1.0))
@@ -231,7 +247,23 @@ def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9
     return L, jnp.all(jnp.isfinite(jnp.diagonal(L)))
 
 
-def coarse_correction(space: CoarseSpace, factor, ok, S9, r: Float[Array, "3 n_vert"]) -> Float[Array, "3 n_vert"]:
-    """(SZ) E⁻¹ (SZ)ᵀ r for a residual r in range(S) (so that (SZ)ᵀ r = Zᵀ r)."""
-    c = cho_solve((factor, True), _restrict(space, r).reshape(-1)).reshape(space.n_agg, 3)
-    return vec3.matvec(S9, _expand(space, jnp.where(ok, c, 0.0)))
+def coarse_inverse(factor, dtype) -> Float[Array, "3N 3N"]:
+    """E⁻¹ from its Cholesky factor, in ``dtype``, symmetrised: for solves that apply the
+    correction many times (the derivative solves' float32 CG of :func:`clothjax.mpcg.refined_pcg`,
+    ~80 iterations per step on hanging66), where one matrix-vector product per iteration
+    is cheaper than two triangular solves (each is sequential in its 3N rows)."""
+    lo = factor.astype(dtype)
+    inv = cho_solve((lo, True), jnp.eye(lo.shape[0], dtype=dtype))
+    return 0.5 * (inv + inv.T)
+
+
+def coarse_correction(space: CoarseSpace, factor, ok, S9, r: Float[Array, "3 n_vert"], *,
+                      inverse=None, at=None) -> Float[Array, "3 n_vert"]:
+    """(SZ) E⁻¹ (SZ)ᵀ r for a residual r in range(S) (so that (SZ)ᵀ r = Zᵀ r), by two
+    triangular solves with E's Cholesky ``factor``, or a product with ``inverse``
+    (:func:`coarse_inverse`) when one is given. ``at``: the vertices outside which S = I
+    (:func:`clothjax.mpcg.filtered_solve`'s ``filtered_at``), where alone S is applied."""
+    rc = _restrict(space, r).reshape(-1)
+    c = (cho_solve((factor, True), rc) if inverse is None else inverse @ rc).reshape(space.n_agg, 3)
+    y = _expand(space, jnp.where(ok, c, 0.0))
+    return vec3.matvec(S9, y) if at is None else vec3.matvec_at(S9, y, at)

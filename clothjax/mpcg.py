@@ -56,9 +56,9 @@ from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
 from . import vec3
-from .coarse import CoarseSpace, coarse_correction, coarse_factor
+from .coarse import CoarseSpace, coarse_correction, coarse_factor, coarse_inverse
 from .custom_transpose import is_symbolic_zero as _is_zero
-from .sparse import diagonal_blocks, matvec_cols, shifted
+from .sparse import diagonal_blocks, matvec_banded, matvec_cols, shifted, unfold_symmetric
 
 
 SOLUTION_NAME = "mpcg_solution"
@@ -167,8 +167,12 @@ def refined_pcg(op, precond, op_lo, precond_lo, rhs, y0, *, tol: float, max_iter
     only slower. Why: CG on hanging66 is bound by memory
     traffic; its banded product takes 0.046 ms in float32 against 0.082 ms in float64, and the
     coarse correction's triangular solves and the vector updates gain likewise
-    (benchmarks/RESULTS.md, "2026-12-16 (sixth session)"). Returns ``(y, CGInfo)``, whose
-    iterations count both precisions'.
+    (benchmarks/RESULTS.md, "2026-12-16 (sixth session)"). The float32 operators are built for
+    many iterations (:func:`_operators`): Â unfolded into every offset
+    (:func:`clothjax.sparse.unfold_symmetric`), and the coarse correction as one product with an
+    explicit E⁻¹ (:func:`clothjax.coarse.coarse_inverse`) instead of two triangular solves; on
+    hanging66 they took a float32 iteration from ~205 to ~150 µs ("2026-12-17 (second session)").
+    Returns ``(y, CGInfo)``, whose iterations count both precisions'.
     """
     lo = jnp.float32
     b, safe, delta0, y, r, _, delta = _start(op, rhs, precond, y0, guard_guess)
@@ -222,12 +226,7 @@ def _filter_rhs(S9, y, at=None):
     XLA:CPU removes barriers before fusion.) The dot in turn wants y transposed, which cost
     ~0.5 ms of a ~12 ms step."""
     if at is not None:
-        # S y = y − (I − S) y, with (I − S) y zero outside ``at``: a scatter-add (linear and
-        # transposable, unlike a scatter-set), each column's share divided by how often it
-        # appears in ``at``.
-        eye = jnp.eye(3, dtype=S9.dtype)[:, :, None]
-        times = jnp.zeros(y.shape[-1], y.dtype).at[at].add(1.0)[at]
-        return y.at[:, at].add(-vec3.matvec(eye - S9[:, :, at], y[:, at]) / times)
+        return vec3.matvec_at(S9, y, at)
     return jnp.einsum("abn,bn->an", S9, y)
 
 
@@ -268,22 +267,32 @@ def filtered_blocks_at(cols, offsets, blocks, S, at):
 
 
 def _operators(pattern, blocks, B, S9, pre, dtype=None):
-    """The products of a solve: A, the filter S, Â and P⁻¹. With ``dtype``, Â and P⁻¹ use
-    S, Â's blocks, the block-Jacobi inverses and the coarse factor rounded to it (the
-    inner solves of :func:`refined_pcg`)."""
+    """The products of a solve: A, the filter S, Â and P⁻¹. With ``dtype`` (the inner solves
+    of :func:`refined_pcg`), Â and P⁻¹ use S, Â's blocks, the block-Jacobi inverses and E⁻¹
+    in it, formed once for the solve's many iterations: Â's banded blocks unfolded into
+    every offset (:func:`clothjax.sparse.unfold_symmetric`; the folded product recomputes
+    the transposed half inside its kernel) and E⁻¹ explicit (:func:`clothjax.coarse.coarse_inverse`)."""
     cols, offsets, diag_k = pattern
+    inverse = None
+    op = lambda y: matvec_cols(cols, offsets, B, y)
     if dtype is not None:
         P9, coarse, factor, ok, at = pre
         B, S9 = B.astype(dtype), S9.astype(dtype)
-        pre = (P9.astype(dtype), coarse, None if factor is None else factor.astype(dtype), ok, at)
+        pre = (P9.astype(dtype), coarse, None, ok, at)
+        if factor is not None:
+            inverse = coarse_inverse(factor, dtype)
+        if offsets is not None:
+            # The inner solves apply Â ~40 times per refinement round: unfolded storage.
+            full_offsets, B_full = unfold_symmetric(offsets, B)
+            op = lambda y: matvec_banded(full_offsets, B_full, y)
     A = lambda y: matvec_cols(cols, offsets, blocks, y)
     filt = lambda y: vec3.matvec(S9, y)
-    op = lambda y: matvec_cols(cols, offsets, B, y)
-    P9, coarse, factor, ok, _ = pre
+    P9, coarse, factor, ok, at = pre
     if coarse is None:
         precond = lambda r: vec3.matvec(P9, r)
     else:
-        precond = lambda r: vec3.matvec(P9, r) + coarse_correction(coarse, factor, ok, S9, r)
+        precond = lambda r: vec3.matvec(P9, r) + coarse_correction(coarse, factor, ok, S9, r,
+                                                                    inverse=inverse, at=at)
     return A, filt, op, precond
 
 
@@ -463,7 +472,7 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     if coarse is None or method == "dense":
         pre = (lax.stop_gradient(P9), None, None, None, at)
     else:
-        factor, ok = coarse_factor(coarse, B, S9)
+        factor, ok = coarse_factor(coarse, B, S9, at)
         pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok, at)
     if shift is not None and shift.shape != b.shape:
         raise ValueError(f"filtered_solve: shift must have the right-hand side's shape {b.shape}, "

@@ -204,6 +204,36 @@ def matvec_cols(cols, offsets, blocks, x):
     return y
 
 
+def unfold_symmetric(offsets: tuple[int, ...], blocks: Float[Array, "K 3 3 n_vert"]):
+    """Symmetric banded storage (module docstring) unfolded into every offset: returns the
+    2K − 1 offsets ``(−o_{K−1}, …, 0, …, o_{K−1})`` and their blocks, block (i, i − o) being
+    ``blocks[k, :, :, i − o]ᵀ`` for slot k of offset o (zero where i − o < 0).
+
+    For solves that apply A many times (:func:`matvec_banded`): on hanging66 in float32 the
+    unfolded product took 62 instead of 89 µs per CG iteration (and 125 instead of 141 µs in
+    float64) although it streams twice the blocks, because the folded product computes the
+    transposed contributions of each output row from shifted rows inside one kernel."""
+    n = blocks.shape[-1]
+    full = sorted(set(offsets) | {-o for o in offsets})
+    out = [blocks[offsets.index(o)] if o >= 0 else
+           _shift(jnp.swapaxes(blocks[offsets.index(-o)], 0, 1), -o, n) for o in full]
+    return tuple(full), jnp.stack(out)
+
+
+def matvec_banded(offsets: tuple[int, ...], blocks: Float[Array, "K 3 3 n_vert"],
+                  x: Float[Array, "3 n_vert"]) -> Float[Array, "3 n_vert"]:
+    """y_i = Σ_k B_k,i x_{i+o_k} for a banded matrix stored at every offset o_k (positive or
+    negative, as :func:`unfold_symmetric` returns it); out-of-range columns have zero blocks."""
+    n = x.shape[-1]
+    lo, hi = max(0, -min(offsets)), max(0, max(offsets))
+    xp = jnp.pad(x, ((0, 0), (lo, hi)))
+    y = jnp.zeros_like(x)
+    for k, o in enumerate(offsets):
+        B, xk = blocks[k], xp[:, lo + o: lo + o + n]
+        y = y + B[:, 0] * xk[0] + B[:, 1] * xk[1] + B[:, 2] * xk[2]
+    return y
+
+
 def diagonal_blocks(structure: BlockStructure, blocks) -> Float[Array, "n_vert 3 3"]:
     """The diagonal 3×3 block of every row, as ``(n_vert, 3, 3)``."""
     n = blocks.shape[-1]

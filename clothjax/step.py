@@ -47,8 +47,9 @@ class SolverConfig:
         without, against +0.144 and +0.140 converged; at 1e-4 every component was within
         0.4 %, at the default 1e-6 within 2e-4 (benchmarks/RESULTS.md). Looser is faster: at 1e-5
         the cotangent solves took 28 % fewer iterations, the 100-step gradient 3.7 instead of
-        4.3 s, and its worst component was 1.5e-3 off (4e-5 at 1e-6; "2026-12-17" in
-        RESULTS.md). This bounds the error
+        4.3 s (measured before the float32 solves' cheaper iterations of "2026-12-17 (second
+        session)", which brought the default to ~3.7 s), and its worst component was 1.5e-3
+        off (4e-5 at 1e-6; "2026-12-17" in RESULTS.md). This bounds the error
         of the derivative solves only: the derivative is that of the exact implicit step along
         the trajectory the forward solves computed, and with a loose ``cg_tol`` that trajectory,
         and so the gradient of weakly identified parameters such as the bend constants, can

@@ -145,6 +145,17 @@ def matvec(M, y):
     return M0 * y0 + M1 * y1 + M2 * y2
 
 
+def matvec_at(M, y, at):
+    """:func:`matvec` for ``(3, 3, n)`` matrices M that are the identity at every column outside
+    ``at`` ``(m,)`` (a vertex may appear more than once): only those columns change, a gather
+    and a scatter of m columns instead of reading all of M. M y = y − (I − M) y, with
+    (I − M) y zero outside ``at``, as a scatter-add (linear and transposable, unlike a
+    scatter-set), each column's share divided by how often it appears in ``at``."""
+    eye = jnp.eye(3, dtype=M.dtype)[:, :, None]
+    times = jnp.zeros(y.shape[-1], y.dtype).at[at].add(1.0)[at]
+    return y.at[:, at].add(-matvec(eye - M[:, :, at], y[:, at]) / times)
+
+
 def eye_like(a):
     """The identity as ``(3, 3, *batch)`` broadcastable against ``a`` (3, *batch)."""
     shape = (3, 3) + (1,) * (a.ndim - 1)

@@ -76,6 +76,10 @@ def test_coarse_matrix_is_the_galerkin_product(permute):
     # Off the diagonal blocks, the regulariser never enters.
     off = ~np.kron(np.eye(space.n_agg, dtype=bool), np.ones((3, 3), bool))
     np.testing.assert_allclose(E[off], ref[off], atol=1e-12 * np.abs(ref).max())
+    # Told where S differs from I (a vertex listed twice), the factor is the same.
+    L_at, ok_at = coarse.coarse_factor(space, B, S9, jnp.asarray([0, 3, 5, 3]))
+    assert bool(ok_at)
+    np.testing.assert_allclose(np.asarray(L_at), np.asarray(L), rtol=1e-13, atol=1e-15 * np.abs(L).max())
 
 
 def test_preconditioner_is_symmetric_positive_definite_on_the_filtered_space():
@@ -96,6 +100,16 @@ def test_preconditioner_is_symmetric_positive_definite_on_the_filtered_space():
             for q in Q.T]
     C = Q.T @ np.stack(cols, axis=1)
     np.testing.assert_allclose(C, C.T, atol=1e-10 * np.abs(C).max())
+    # The explicit inverse (the float32 derivative solves') and S applied at the constrained
+    # vertices only give the same correction.
+    inv = coarse.coarse_inverse(L, jnp.float64)
+    constrained = jnp.asarray([0, 3, 5, 18, 19, 23, 24, 19])   # S ≠ I there (19 twice)
+    for q in Q.T[:5]:
+        r = jnp.asarray(q.reshape(n, 3).T)
+        ref = np.asarray(coarse.coarse_correction(space, L, ok, S9, r))
+        for kw in ({"inverse": inv}, {"at": constrained}, {"inverse": inv, "at": constrained}):
+            np.testing.assert_allclose(np.asarray(coarse.coarse_correction(space, L, ok, S9, r, **kw)), ref,
+                                       atol=1e-10 * np.abs(ref).max())
     assert np.min(np.linalg.eigvalsh(0.5 * (C + C.T))) > -1e-10 * np.abs(C).max()
     # Its output stays in range(S): the constrained directions get nothing.
     out = np.stack(cols, axis=1)

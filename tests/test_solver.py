@@ -267,3 +267,8 @@ def test_banded_storage_keeps_the_upper_half(jacobian):
     u = np.random.default_rng(2).standard_normal((3, mesh.n_vertices))
     np.testing.assert_allclose(np.asarray(sparse.matvec(st, stencil, jnp.asarray(u))).T.ravel(),
                                A @ u.T.ravel(), atol=1e-13 * np.abs(A).max())
+    # Unfolded into all 13 offsets (the derivative solves' float32 storage): the same product.
+    offsets, full = sparse.unfold_symmetric(st.offsets, stencil)
+    assert offsets == tuple(sorted({o for o in st.offsets} | {-o for o in st.offsets}))
+    np.testing.assert_allclose(np.asarray(sparse.matvec_banded(offsets, full, jnp.asarray(u))).T.ravel(),
+                               A @ u.T.ravel(), atol=1e-13 * np.abs(A).max())
