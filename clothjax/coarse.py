@@ -227,8 +227,8 @@ def coarse_factor(space: CoarseSpace, filtered: Float[Array, "K 3 3 n_vert"], S9
         # S_i = I outside ``at``, so C = Σ_{i∈I∩at} (I − S_i): a scatter of a few blocks instead
         # of a sum over every vertex (on hanging66 that sum took ~0.5 ms of a step). A vertex
         # listed twice counts once.
-        times = jnp.zeros(n, filtered.dtype).at[at].add(1.0)[at]
-        C = jax.ops.segment_sum(jnp.moveaxis(eye[:, :, None] - S9[:, :, at], -1, 0) / times[:, None, None],
+        share = vec3.listed_share(at, n, filtered.dtype)[:, None, None]
+        C = jax.ops.segment_sum(jnp.moveaxis(eye[:, :, None] - S9[:, :, at], -1, 0) * share,
                                 space.aggregate[at], num_segments=N)
     # Each stored block adds its diagonal entries to E's diagonal 0, 1 or 2 times.
     on_diag = space.pair == (space.aggregate * (N + 1))[None, :]

@@ -145,6 +145,13 @@ def matvec(M, y):
     return M0 * y0 + M1 * y1 + M2 * y2
 
 
+def listed_share(at, n: int, dtype):
+    """``(m,)`` 1 / (how often each entry of ``at`` appears in ``at``), for vertex lists that
+    may repeat a vertex (``at`` indexes ``n`` columns): summing a per-entry term times its
+    share counts each vertex once."""
+    return 1.0 / jnp.zeros(n, dtype).at[at].add(1.0)[at]
+
+
 def matvec_at(M, y, at):
     """:func:`matvec` for ``(3, 3, n)`` matrices M that are the identity at every column outside
     ``at`` ``(m,)`` (a vertex may appear more than once): only those columns change, a gather
@@ -152,8 +159,7 @@ def matvec_at(M, y, at):
     (I − M) y zero outside ``at``, as a scatter-add (linear and transposable, unlike a
     scatter-set), each column's share divided by how often it appears in ``at``."""
     eye = jnp.eye(3, dtype=M.dtype)[:, :, None]
-    times = jnp.zeros(y.shape[-1], y.dtype).at[at].add(1.0)[at]
-    return y.at[:, at].add(-matvec(eye - M[:, :, at], y[:, at]) / times)
+    return y.at[:, at].add(-matvec(eye - M[:, :, at], y[:, at]) * listed_share(at, y.shape[-1], y.dtype))
 
 
 def eye_like(a):
