@@ -29,6 +29,7 @@ scatter-add per step, with index maps computed once in numpy.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -160,10 +161,8 @@ def _assemble_stencil(structure, diag, families):
 
 def _shift(a, s, n):
     """``a`` moved by s rows along its last axis: out[..., t] = a[..., t − s], zero outside."""
-    pad = [(0, 0)] * (a.ndim - 1)
-    if s >= 0:
-        return jnp.pad(a, pad + [(s, 0)])[..., :n]
-    return jnp.pad(a, pad + [(0, -s)])[..., -s:]
+    # One lax.pad with negative padding on the far side: no nested jit to trace per call.
+    return jax.lax.pad(a, jnp.zeros((), a.dtype), [(0, 0, 0)] * (a.ndim - 1) + [(s, -s, 0)])
 
 
 def matvec(structure: BlockStructure, blocks: Float[Array, "K 3 3 n_vert"],

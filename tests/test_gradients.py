@@ -28,9 +28,11 @@ def loss(params, x0, solver=SOLVER):
     return jnp.sum((out.x - TARGET) ** 2) + jnp.sum(out.v[-1] ** 2)
 
 
-# Compiled once for this file's tests (the solver is static).
+# Compiled once for this file's tests (the solver is static); derivatives with respect to both
+# the constants and the initial positions, so that the initial-state test reuses them.
 LOSS = jax.jit(loss, static_argnums=2)
-GRAD = jax.jit(jax.grad(loss), static_argnums=2)
+GRAD = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+JACFWD = jax.jit(jax.jacfwd(loss, argnums=(0, 1)), static_argnums=2)
 
 
 @pytest.mark.parametrize("jacobian", ["exact", "projected"])
@@ -42,8 +44,7 @@ def test_reverse_forward_and_finite_difference_gradients_agree(jacobian):
         # (at rest every C is exactly 0), so central differences are meaningful.
         x0 = x0 * jnp.array([1.02, 1.02, 1.0])
     solver = dataclasses.replace(SOLVER, jacobian=jacobian)
-    g_rev = GRAD(P0, x0, solver)
-    g_fwd = jax.jacfwd(loss)(P0, x0, solver)
+    g_rev, g_fwd = GRAD(P0, x0, solver)[0], JACFWD(P0, x0, solver)[0]
     f = LOSS
     for name in PARAM_FIELDS:
         p = float(getattr(P0, name))
@@ -59,8 +60,8 @@ def test_reverse_forward_and_finite_difference_gradients_agree(jacobian):
 def test_initial_state_gradient_matches_directional_difference():
     x0 = jnp.asarray(MESH.x_rest)
     d = jnp.asarray(np.random.default_rng(1).standard_normal(x0.shape)) * 1e-2
-    g = jax.grad(loss, argnums=1)(P0, x0)
-    _, jv = jax.jvp(lambda x: loss(P0, x), (x0,), (d,))
+    g = GRAD(P0, x0, SOLVER)[1]
+    jv = jnp.sum(JACFWD(P0, x0, SOLVER)[1] * d)
     f = lambda p, x: LOSS(p, x, SOLVER)
     eps = 1e-4
     fd = (f(P0, x0 + eps * d) - f(P0, x0 - eps * d)) / (2 * eps)
@@ -78,7 +79,7 @@ def test_checkpointed_rollout_gives_the_same_gradient_and_keeps_the_solutions(ca
 
     # (Without the kept solutions the gradient is computed as before they were kept, when
     # this test compared it; one compile fewer.)
-    g1 = GRAD(P0, x0, SOLVER)
+    g1 = GRAD(P0, x0, SOLVER)[0]
     g2 = jax.grad(loss_ck)(P0)
     for name in PARAM_FIELDS:
         np.testing.assert_allclose(float(getattr(g2, name)), float(getattr(g1, name)), rtol=1e-10)

@@ -151,11 +151,14 @@ def test_active_frames_simulates_a_prefix_and_holds_the_rest():
                            active_frames=active, **kw).x
 
     y = jnp.log(jnp.array([100.0, 2e-6]))
-    short, held = frames(y, 3), frames(y, 6, 3)
+    short, held, full = frames(y, 3), frames(y, 6, 3), frames(y, 6, 6)
     assert np.array_equal(np.asarray(held[:3]), np.asarray(short))
     assert np.array_equal(np.asarray(held[3:]), np.broadcast_to(np.asarray(short[2]), (3,) + short.shape[1:]))
-    jf_short = jax.jacfwd(lambda t: frames(t, 3)[-1].sum())(y)
-    jf_held = jax.jacfwd(lambda t: frames(t, 6, 3)[-1].sum())(y)
+    assert np.array_equal(np.asarray(full[:3]), np.asarray(short))
+    # Frame 2's derivatives with 3 active frames against all 6 active (whose frame 2 is the
+    # 3-frame rollout's last): one compiled program, the active count traced.
+    jf = jax.jit(lambda active: jax.jacfwd(lambda t: frames(t, 6, active)[2].sum())(y))
+    jf_held, jf_short = jf(jnp.int32(3)), jf(jnp.int32(6))
     g_held = jax.grad(lambda t: frames(t, 6, 3, checkpoint_every=2)[-1].sum())(y)
     assert np.allclose(jf_held, jf_short, rtol=1e-9) and np.allclose(g_held, jf_short, rtol=1e-6)
     with pytest.raises(ValueError, match="active_frames"):
