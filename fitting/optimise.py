@@ -189,14 +189,24 @@ def _step(solver, method, y, state, bounds, problem, window):
     done, result = solver.terminate(fn, y, (problem, window), {}, state, frozenset())
     loss = _loss_of(state)
     if method == "levenberg_marquardt":
-        # Gauss–Newton decrement ½ gᵀ(JᵀJ)⁺g: the decrease an undamped Gauss–Newton step
-        # predicts. Below rtol·loss the fit is done, even where undetermined directions keep
-        # θ moving (optimistix's Cauchy test also needs θ to stop).
-        J, r = state.aux[0], state.f_info.residual
-        g = J.T @ r
-        decrement = 0.5 * g @ jnp.linalg.lstsq(J.T @ J, g, rcond=1e-12)[0]
+        decrement = gauss_newton_decrement(state.aux[0], state.f_info.residual, y, lo, hi)
         done = done | ((decrement <= solver.rtol * loss + solver.atol ** 2) & (state.num_accepted_steps > 1))
     return y, state, loss, result == optx.RESULTS.successful, done, trial, state.num_accepted_steps
+
+
+def gauss_newton_decrement(J, r, y, lo, hi):
+    """½ gᵀ(J_FᵀJ_F)⁺g_F (g = Jᵀr): the decrease of ½‖r‖² that an undamped Gauss–Newton step
+    over the free constants F predicts, with J ``(n_resid, n_theta)``, r ``(n_resid,)``, and
+    y, lo, hi ``(n_theta,)`` in the fitted (log) coordinates. Below rtol·loss a fit is done,
+    even where undetermined directions keep θ moving (optimistix's Cauchy test also needs θ
+    to stop). A constant held at a bound by a gradient pointing out of the box is not free:
+    no step inside the bounds lowers the loss along it."""
+    g = J.T @ r
+    at_lo = (y <= lo + 1e-12 * (1.0 + jnp.abs(lo))) & (g > 0)
+    at_hi = (y >= hi - 1e-12 * (1.0 + jnp.abs(hi))) & (g < 0)
+    free = ~(at_lo | at_hi)
+    Jf, gf = jnp.where(free[None, :], J, 0.0), jnp.where(free, g, 0.0)
+    return 0.5 * gf @ jnp.linalg.lstsq(Jf.T @ Jf, gf, rcond=1e-12)[0]
 
 
 class _Stepper:

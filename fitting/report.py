@@ -116,7 +116,13 @@ def write_report(out: Path, doc: dict, scene: Scene, problem: Problem, free: Fre
     for name, c in doc["constants"].items():
         lo, hi = c["interval_95"]
         lines.append(f"| {name} | {_fmt(c['value'])} | {_fmt(c['se'])} | {c['relative_se']:.2%} | "
-                     f"[{_fmt(lo)}, {_fmt(hi)}] | {c['verdict']} |")
+                     f"[{_fmt(lo)}, {_fmt(hi)}] | {c['verdict']}"
+                     + (f"; **at its {c['at_bound']} bound**" if c.get("at_bound") else "") + " |")
+    bounded = [n for n, c in doc["constants"].items() if c.get("at_bound")]
+    if bounded:
+        lines += ["", f"{', '.join(bounded)} stopped on a bound of `fit.parameters`: the data may want "
+                  "them further out, and their intervals ignore the bound. Widen the bounds, or read the value "
+                  "as a limit."]
     if doc["fixed"]:
         lines += ["", "Fixed: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in doc["fixed"].items()) + "."]
     lines += ["", "Standard errors are Gauss–Newton's, s²(JᵀJ)⁻¹ at the optimum, with the noise scale s² = "

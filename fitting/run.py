@@ -108,7 +108,8 @@ def print_summary(doc: dict, out: Path | None) -> None:
     print(("converged" if doc["converged"] else "WARNING: NOT CONVERGED") + f": {doc['stop_reason']}")
     for name, c in doc["constants"].items():
         lo, hi = c["interval_95"]
-        print(f"  {name:10s} {c['value']:.5g} ± {c['se']:.3g}  (95 %: {lo:.4g} .. {hi:.4g}; {c['verdict']})")
+        bound = f"; AT ITS {c['at_bound'].upper()} BOUND" if c.get("at_bound") else ""
+        print(f"  {name:10s} {c['value']:.5g} ± {c['se']:.3g}  (95 %: {lo:.4g} .. {hi:.4g}; {c['verdict']}{bound})")
     for t, v in doc["residuals"].items():
         print(f"  residual {t}: {v['rms_mm']:.3f} mm RMS over {v['count']} observations")
     if doc["weakest_combination"]:

@@ -41,9 +41,19 @@ def verdict(rel_se: float) -> str:
     return "well determined" if rel_se < WELL else ("weakly determined" if rel_se < WEAK else "not determined")
 
 
+def _at_bound(t: float, lo: float, hi: float) -> str | None:
+    """"lower" or "upper" where θ sits on that bound of the box (the Gauss–Newton interval
+    then ignores the bound and the data may want the constant further out), else None."""
+    if np.isfinite(lo) and t <= lo + 1e-9 * (1.0 + abs(lo)):
+        return "lower"
+    if np.isfinite(hi) and t >= hi - 1e-9 * (1.0 + abs(hi)):
+        return "upper"
+    return None
+
+
 def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=None) -> dict:
     """The uncertainty summary at θ (JSON-able): per-constant value, SE, relative SE, 95 %
-    interval and verdict; the correlation matrix; the eigen-decomposition of the constants'
+    interval, verdict and ``at_bound`` ("lower", "upper" or None); the correlation matrix; the eigen-decomposition of the constants'
     information matrix; N, p, s² and the condition number. ``r`` and ``J`` at θ over the whole
     window are computed if not given."""
     theta = jnp.asarray(theta)
@@ -64,6 +74,7 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
     info = np.linalg.pinv(cov_c / s2, hermitian=True) if nc else np.zeros((0, 0))
     lam, vec = np.linalg.eigh(info) if nc else (np.zeros(0), np.zeros((0, 0)))
     values = free.values(np.asarray(theta))
+    th, (b_lo, b_hi) = np.asarray(theta), free.theta_bounds()
     constants = {}
     for i, name in enumerate(free.names):
         if free.log[i]:
@@ -75,7 +86,8 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
             rel = se_nat / abs(values[i]) if values[i] != 0 else math.inf
             lo, hi = values[i] - 1.96 * se_nat, values[i] + 1.96 * se_nat
         constants[name] = {"value": float(values[i]), "se": se_nat, "se_log": float(se[i]) if free.log[i] else None,
-                           "relative_se": rel, "interval_95": [float(lo), float(hi)], "verdict": verdict(rel)}
+                           "relative_se": rel, "interval_95": [float(lo), float(hi)], "verdict": verdict(rel),
+                           "at_bound": _at_bound(th[i], b_lo[i], b_hi[i])}
     eig = [{"eigenvalue": float(lam[k]), "vector": vec[:, k].tolist(),
             "combination": describe_combination(free.names, vec[:, k], free.log)} for k in range(nc)]
     return {"constants": constants, "names": list(free.names),

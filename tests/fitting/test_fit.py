@@ -143,3 +143,30 @@ def test_cli_writes_every_output(tmp_path, swing_capture):
     assert doc["weakest_combination"] and doc["optimiser"]["history"]
     assert "vt " in (out / "frames" / "frame_0000.obj").read_text()
     assert "Converged" in (out / "report.md").read_text()
+
+
+def test_the_gauss_newton_decrement_ignores_constants_held_at_a_bound():
+    # r = A y − b on a 2-parameter linear problem whose unconstrained optimum has y₁ < 0.
+    from fitting.optimise import gauss_newton_decrement
+    A = jnp.array([[1.0, 0.2], [0.1, 1.0], [0.3, 0.4]])
+    b = jnp.array([1.0, -2.0, 0.5])
+    lo, hi = jnp.array([-jnp.inf, 0.0]), jnp.array([jnp.inf, jnp.inf])
+    y_free = jnp.linalg.lstsq(A[:, :1], b)[0]            # optimum of y₀ with y₁ held at 0
+    y = jnp.array([y_free[0], 0.0])
+    r = A @ y - b
+    assert float((A.T @ r)[1]) > 0                          # the loss falls towards y₁ < 0
+    assert float(gauss_newton_decrement(A, r, y, lo, hi)) < 1e-20
+    # without the bound, or off it, the decrement is the full Gauss–Newton one, ½ gᵀ(AᵀA)⁻¹g
+    for y_at, lo_at in ((y, jnp.full(2, -jnp.inf)), (y + jnp.array([0.0, 0.1]), lo)):
+        r_at = A @ y_at - b
+        g = A.T @ r_at
+        np.testing.assert_allclose(float(gauss_newton_decrement(A, r_at, y_at, lo_at, hi)),
+                                   float(0.5 * g @ jnp.linalg.solve(A.T @ A, g)), rtol=1e-10)
+
+
+def test_a_constant_on_a_bound_is_marked():
+    from fitting.uncertainty import _at_bound
+    assert _at_bound(np.log(1e-8), np.log(1e-8), np.log(1e-2)) == "lower"
+    assert _at_bound(np.log(1e-2), np.log(1e-8), np.log(1e-2)) == "upper"
+    assert _at_bound(np.log(1e-5), np.log(1e-8), np.log(1e-2)) is None
+    assert _at_bound(0.0, -np.inf, np.inf) is None
