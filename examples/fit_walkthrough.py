@@ -92,7 +92,7 @@ cfg = cfg.model_copy(update={
     "output": (WORK / "fit").resolve(),
     "cloth": cfg.cloth.model_copy(update={"patches": truth_cfg.cloth.patches})})
 if QUICK:
-    cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"cg_tol": 1e-8})})
+    cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"cg_tol": 1e-8, "dt": 0.005})})
 capture, scene, free, problem, windows = prepare(cfg)
 print(scene.describe())
 print("free constants:", free.names, "\nwindows (fitted frames):", windows)

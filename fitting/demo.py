@@ -3,7 +3,7 @@
 1. ``fitting.synthetic`` simulates ``examples/swing/truth.yaml`` (Table 3.1's constants at
    dt = 1.25 ms) and renders it for two cameras;
 2. ``capture.run`` captures it (stereo, SIFT, (u,v));
-3. ``fitting.run`` fits the seven constants with ``examples/swing/fabric.yaml`` (dt = 5 ms,
+3. ``fitting.run`` fits the seven constants with ``examples/swing/fabric.yaml`` (dt = 2.5 ms,
    every constant started 3× off);
 4. the recovered constants are printed next to the truth.
 
@@ -62,7 +62,9 @@ def main(argv=None) -> int:
         t = truth["constants"][name]
         print(f"  {name:10s} {t:10.4g} {c['value']:10.4g} {c['se']:9.2g} {c['value'] / t - 1:+8.1%}")
     print("Damping constants absorb backward Euler's numerical damping at the fit's dt (about k·h each), "
-          "so they need not match a truth simulated at a finer dt; see fitting/README.md.")
+          "so they need not match a truth simulated at a finer dt. The stiffness constants carry the "
+          "capture's errors: its (u,v) pre-strain the placed initial state by about 0.5 %, against at most "
+          "about 0.7 % of strain from gravity. See fitting/README.md, \"What limits a fit\".")
     return 0
 
 

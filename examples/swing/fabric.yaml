@@ -12,7 +12,10 @@ scene:
     - {name: top-left, uv: [0.0, 0.0], radius: 0.01, fixed: true}
     - {name: top-right, uv: [0.63, 0.0], radius: 0.01, fixed: true}
 initial_state: {velocity: zero}
-simulation: {dt: 0.005, cg_tol: 1.0e-6}
+# dt = 2.5 ms, twice the truth's: at 5 ms backward Euler's numerical damping changes the swing
+# more than the constants can make up (the truth's own constants fit it worse than a k_stretch
+# of 15), and the fit is far off; see fitting/README.md, "What limits a fit".
+simulation: {dt: 0.0025, cg_tol: 1.0e-6}
 fit:
   parameters:                     # each constant starts 3x off Table 3.1
     k_stretch: {init: 300, bounds: [1, 1.0e5]}
