@@ -22,15 +22,19 @@ with warnings.catch_warnings():
 
 
 def arviz_diagnostics(draws: np.ndarray, names) -> dict:
-    """ESS (bulk, tail) and R̂ per coordinate of ``draws`` (chains, draws, D)."""
+    """ESS (bulk, tail) and R̂ per coordinate of ``draws`` (chains, draws, D). A coordinate
+    that no chain ever moved (every transition rejected or divergent) has no effective
+    samples: ESS 0 and R̂ NaN, where arviz would count each repeated draw as one."""
     data = az.convert_to_dataset({f"c{i}": draws[:, :, i] for i in range(draws.shape[-1])})
     ess_b = az.ess(data, method="bulk")
     ess_t = az.ess(data, method="tail")
     rhat = az.rhat(data)
+    stuck = np.all(np.ptp(draws, axis=1) == 0, axis=0)
     out = {}
     for i, n in enumerate(names):
-        out[n] = {"ess_bulk": float(ess_b[f"c{i}"]), "ess_tail": float(ess_t[f"c{i}"]),
-                  "rhat": float(rhat[f"c{i}"])}
+        out[n] = ({"ess_bulk": 0.0, "ess_tail": 0.0, "rhat": float("nan")} if stuck[i] else
+                  {"ess_bulk": float(ess_b[f"c{i}"]), "ess_tail": float(ess_t[f"c{i}"]),
+                   "rhat": float(rhat[f"c{i}"])})
     return out
 
 

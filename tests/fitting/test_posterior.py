@@ -231,3 +231,12 @@ def test_nuts_samples_a_gaussian(tmp_path):
     assert min(v["ess_bulk"] for v in d.values()) > 200 and max(v["rhat"] for v in d.values()) < 1.02
     with h5py.File(tmp_path / "p.h5", "r") as h:
         assert h["nuts"]["draws"].shape == (2, 400, 2)
+
+
+def test_a_chain_that_never_moved_has_no_effective_samples():
+    from fitting.posterior_diagnostics import arviz_diagnostics
+    rng = np.random.default_rng(0)
+    draws = np.stack([np.full((2, 40), 1.5), rng.standard_normal((2, 40))], axis=-1)  # (chains, draws, 2)
+    d = arviz_diagnostics(draws, ["stuck", "moving"])
+    assert d["stuck"]["ess_bulk"] == 0.0 and d["stuck"]["ess_tail"] == 0.0 and np.isnan(d["stuck"]["rhat"])
+    assert d["moving"]["ess_bulk"] > 10
