@@ -163,12 +163,15 @@ class InitialStateConfig(_Frozen):
     """``initial_state``: from the first fitted frame of the capture; ``velocity`` ``zero`` or
     ``finite_difference`` (frames 0-1); ``correction``: null or a :class:`CorrectionConfig`;
     ``smoothing``: the thin plate's weight when vertices are placed from a frame's samples,
-    relative to the data's weight per vertex (:mod:`fitting.placement`)."""
+    relative to the data's weight per vertex (:mod:`fitting.placement`); ``strain_weight``:
+    the weight of the placed cloth's stretch and shear against the data (≥ 0; 0: the thin
+    plate alone), so that (u,v) errors along the surface do not pre-strain the initial state."""
 
     source: Literal["capture"] = "capture"
     velocity: Literal["zero", "finite_difference"] = "zero"
     correction: CorrectionConfig | None = None
     smoothing: PositiveFloat = 1.0
+    strain_weight: float = Field(default=0.0, ge=0.0)
 
 
 class SimulationConfig(_Frozen):

@@ -166,7 +166,8 @@ def _frame_samples(f: FrameData) -> tuple[np.ndarray, np.ndarray]:
 
 def _placer(cfg: FitConfig, mesh: cj.Mesh, smoothing: float | None = None):
     """``place(frame) -> (X (n, 3), seen (n,))``: :func:`~fitting.placement.place_frame` with
-    ``smoothing`` (default ``initial_state.smoothing``)."""
+    ``smoothing`` (default: ``initial_state.smoothing`` and ``strain_weight``; given: a handle's,
+    without the strain term)."""
     from matplotlib.tri import Triangulation
 
     uv, faces = np.asarray(mesh.uv), np.asarray(mesh.faces)
@@ -177,7 +178,8 @@ def _placer(cfg: FitConfig, mesh: cj.Mesh, smoothing: float | None = None):
     def place(f: FrameData) -> tuple[np.ndarray, np.ndarray]:
         suv, sxyz = _frame_samples(f)
         return place_frame(uv, faces, cfg.cloth.patches, suv, sxyz, noise=noise, finder=finder,
-                           smoothing=cfg.initial_state.smoothing if smoothing is None else smoothing)
+                           smoothing=cfg.initial_state.smoothing if smoothing is None else smoothing,
+                           strain_weight=cfg.initial_state.strain_weight if smoothing is None else 0.0)
 
     return place
 
