@@ -308,7 +308,8 @@ class PosteriorConfig(_Frozen):
     (a scale s on every σ, log-uniform in ``noise_bounds``); the stopping rule: N > ``tau_factor``·τ
     with τ changed by < ``tau_rtol`` between checks every ``check_every`` steps, at most
     ``max_steps``; ``runs`` independent ensembles (R̂ across them); ``ensemble``: how one compiled
-    call evaluates the walkers (``vmap``, ``map`` = a loop, ``auto`` = vmap)."""
+    call evaluates the walkers (``vmap``, ``map`` = a loop, ``auto`` = vmap on an accelerator or
+    for a small cloth, the loop for a large one on a CPU)."""
 
     sampler: Literal["emcee", "nuts", "both"] = "emcee"
     prior: Literal["log_uniform", "uniform"] = "log_uniform"

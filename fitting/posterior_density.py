@@ -189,10 +189,21 @@ def with_coordinates(density: LogDensity, parameterisation: str) -> LogDensity:
     return dataclasses.replace(density, log_coords=parameterisation == "log")
 
 
-def ensemble_mode(mode: str) -> str:
-    """``auto``: vmap over the walkers, which measured faster than the loop on CPU too
-    (``benchmarks/RESULTS.md``, posterior)."""
-    return "vmap" if mode == "auto" else mode
+VMAP_MAX_VERTICES = 100
+"""Largest cloth (vertices) whose walkers ``auto`` batches with ``vmap`` on a CPU."""
+
+
+def ensemble_mode(mode: str, n_vertices: int, backend: str | None = None) -> str:
+    """How one compiled call evaluates the walkers: ``mode`` unless it is ``auto``, which picks
+    ``vmap`` on an accelerator, and on a CPU ``vmap`` for a cloth of at most
+    :data:`VMAP_MAX_VERTICES` vertices and ``map`` (a loop) above: a batched rollout's step
+    is already compute-bound on one core at a few hundred vertices, where the loop's smaller
+    working set wins (``benchmarks/RESULTS.md``, posterior)."""
+    if mode != "auto":
+        return mode
+    if (backend or jax.default_backend()) != "cpu":
+        return "vmap"
+    return "vmap" if n_vertices <= VMAP_MAX_VERTICES else "map"
 
 
 @eqx.filter_jit
@@ -203,7 +214,8 @@ def _ensemble(density: LogDensity, problem: Problem, z, mode: str):
 
 def ensemble_log_prob(density: LogDensity, problem: Problem, z, mode: str = "auto") -> np.ndarray:
     """log p at each row of z (B, D), in one compiled call (``vmap`` or ``map``)."""
-    return np.asarray(_ensemble(density, problem, jnp.asarray(z), ensemble_mode(mode)))
+    mode = ensemble_mode(mode, problem.x0.shape[0])
+    return np.asarray(_ensemble(density, problem, jnp.asarray(z), mode))
 
 
 def laplace_in_coordinates(density: LogDensity, theta_hat, cov_theta) -> tuple[np.ndarray, np.ndarray]:

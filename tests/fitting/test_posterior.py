@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from fitting.config import ConfigError, dump_config, load_config
-from fitting.posterior_density import LogDensity, build_density, ensemble_log_prob, log_z3_huber, with_coordinates
+from fitting.posterior_density import (VMAP_MAX_VERTICES, LogDensity, build_density, ensemble_log_prob, ensemble_mode,
+                                       log_z3_huber, with_coordinates)
 from fitting.posterior_emcee import burn_thin, run_emcee, stop_rule
 
 from .synthetic_scenes import SEVEN, fabric, make_capture, truth_values, write_fabric
@@ -240,3 +241,10 @@ def test_a_chain_that_never_moved_has_no_effective_samples():
     d = arviz_diagnostics(draws, ["stuck", "moving"])
     assert d["stuck"]["ess_bulk"] == 0.0 and d["stuck"]["ess_tail"] == 0.0 and np.isnan(d["stuck"]["rhat"])
     assert d["moving"]["ess_bulk"] > 10
+
+
+def test_auto_ensemble_batches_small_cloths_and_loops_over_large_ones_on_a_cpu():
+    assert ensemble_mode("auto", VMAP_MAX_VERTICES, "cpu") == "vmap"
+    assert ensemble_mode("auto", VMAP_MAX_VERTICES + 1, "cpu") == "map"
+    assert ensemble_mode("auto", 10_000, "gpu") == "vmap"
+    assert ensemble_mode("vmap", 10_000, "cpu") == "vmap" and ensemble_mode("map", 4, "gpu") == "map"
