@@ -13,7 +13,7 @@ from .integrators import INTEGRATORS, ORDER
 from .mesh import Mesh, grid_mesh, load_obj_mesh, mesh_from_arrays, refine_1to4
 from .model import ClothModel, Control, State, initial_state, make_control, make_model, no_control
 from .params import TABLE_3_1, ClothParams
-from .results import NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError
+from .results import NEWTON_FAILED, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError
 from .simulate import Rollout, simulate
 from .step import SolverConfig, StepStats, step
 
@@ -22,6 +22,6 @@ __all__ = [
     "Collider", "Plane", "RoundTable", "Sphere", "use_cpu_cores", "FORCE_TERMS", "element_terms", "energies",
     "vertex_masses", "INTEGRATORS", "ORDER", "Mesh", "grid_mesh", "load_obj_mesh",
     "mesh_from_arrays", "refine_1to4", "ClothModel", "Control", "State", "initial_state",
-    "make_control", "make_model", "no_control", "TABLE_3_1", "ClothParams", "NONFINITE", "SOLVE_FAILED",
-    "SUCCESS", "SimulationError", "Rollout", "simulate", "SolverConfig", "StepStats", "step",
+    "make_control", "make_model", "no_control", "TABLE_3_1", "ClothParams", "NEWTON_FAILED", "NONFINITE",
+    "SOLVE_FAILED", "SUCCESS", "SimulationError", "Rollout", "simulate", "SolverConfig", "StepStats", "step",
 ]

@@ -1,4 +1,5 @@
-"""Linearly implicit time integrators, all solved with one MPCG solve per step.
+"""Implicit time integrators: one linearised (MPCG) solve per step, optionally converged by
+Newton iterations.
 
 Each scheme linearises the forces about the current state, f(x+Δx, v+Δv) ≈
 f₀ + K Δx + D Δv (K = ∂f/∂x, D = ∂f/∂v), and reduces the step to
@@ -14,14 +15,20 @@ with v' = v + Δv. The coefficients per scheme:
   α = 2/3, β = 4/9, m = (v − v₋)/3, γ = 2h/3, u = (x − x₋)/3 + (2h/3) v,
   x_base = (4x − x₋)/3, c = 2h/3. Second order, less dissipative. Its first step
   (no history yet) is a backward Euler step.
-* ``midpoint`` — linearised implicit midpoint: x' = x + h(v + v')/2,
+* ``midpoint`` — implicit midpoint: x' = x + h(v + v')/2,
   M Δv = h f((x + x')/2, (v + v')/2). With Δx_mid = h(2v + Δv)/4, Δv_mid = Δv/2:
   α = 1/2, β = 1/4, m = 0, γ = h, u = (h/2) v, x_base = x + (h/2) v, c = h/2.
-  Second order and, for linear undamped forces, exactly energy conserving
-  (symplectic); the low-dissipation scheme for the timestep–damping study.
+  Second order, symplectic, and for linear undamped forces exactly energy conserving;
+  the low-dissipation scheme for the timestep–damping study.
 
-The linearisation with the exact Jacobian keeps each scheme's order (a
-Rosenbrock-type method); :mod:`tests` measure it.
+In every scheme the implicit equation is R(Δv) = M(Δv − m) − γ f(x_s, v_s) = 0 with the force
+taken at the point :func:`stage` gives, x_s = x + u + (βh²/γ) Δv and v_s = v + (αh/γ) Δv, and
+the system above is that equation with f linearised about (x, v).
+With the exact Jacobian that single step keeps each scheme's order (a Rosenbrock-type
+method); with the projected one (:mod:`clothjax.forces`) it is a W-method, and BDF2 and
+midpoint drop to first order. ``SolverConfig(newton_iterations=...)`` converges R(Δv) = 0
+(:mod:`clothjax.newton`), so that each scheme has its own order and dissipation whatever the
+matrix. ``tests/test_physics.py`` measures the orders.
 """
 
 from __future__ import annotations
@@ -74,3 +81,10 @@ def coefficients(integrator: str, state, h) -> Linearised:
         be = _backward_euler(x, v, h)
         return Linearised(*(jnp.where(state.has_prev, a, b) for a, b in zip(bdf, be)))
     raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+
+
+def stage(lin: Linearised, x, v, dv, h):
+    """The point ``(x_s, v_s)`` ``(n, 3)`` each at which the scheme takes the force for a velocity
+    change ``dv`` (the step's end for backward Euler and BDF2, its midpoint for midpoint):
+    x + u + (βh²/γ) Δv and v + (αh/γ) Δv."""
+    return x + lin.u + (lin.beta * h * h / lin.gamma) * dv, v + (lin.alpha * h / lin.gamma) * dv

@@ -49,6 +49,7 @@ from __future__ import annotations
 from functools import partial
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -395,6 +396,81 @@ def _solve_jvp(offsets, options, product_fn, primals, tangents):
     return (dv, info, carry), (dz + dy, zero_info, None if carry is None else c_out)
 
 
+class FilteredSystem(eqx.Module):
+    """One step's filtered operator Â = S A S + (I − S) and its preconditioner, built once
+    (:func:`filtered_system`) for every solve with that matrix: :func:`filtered_solve`'s, and
+    the Newton corrections and derivative iterations of :mod:`clothjax.newton`. Vectors are
+    ``(3, n_vert)`` component rows. Â and P⁻¹ are constants of differentiation; ``blocks``
+    (A) is whatever the caller passed.
+
+    cols, diag_k, offsets: A's pattern (:class:`clothjax.sparse.BlockStructure`).
+    blocks: A's blocks. B: Â's. S9: the filters ``(3, 3, n_vert)``.
+    pre: the preconditioner's parts (block-Jacobi inverses, coarse space, its factor, whether
+        the factor is finite, the vertices ``at`` outside which S = I or ``None``).
+    method: ``"mpcg"`` or ``"dense"``.
+    """
+
+    cols: jax.Array
+    diag_k: jax.Array
+    blocks: jax.Array
+    B: jax.Array
+    S9: jax.Array
+    pre: tuple
+    offsets: tuple | None = eqx.field(static=True)
+    method: str = eqx.field(static=True)
+
+    def _ops(self):
+        return _operators((self.cols, self.offsets, self.diag_k), self.blocks, self.B, self.S9, self.pre)
+
+    def apply(self, y):
+        """A y (unfiltered)."""
+        return self._ops()[0](y)
+
+    def filter(self, y):
+        """S y, for right-hand sides."""
+        return _filter_rhs(self.S9, y, self.pre[4])
+
+    def norm2(self, r):
+        """rᵀP⁻¹r, the preconditioner's norm squared (the quantity MPCG's tolerance bounds)."""
+        return jnp.sum(r * self._ops()[3](r))
+
+    def solve(self, r, *, tol: float, max_iter: int, guess=None):
+        """y ∈ range(S) with Â y = r for ``r`` in range(S), by PCG from S·``guess`` (default 0)
+        or a direct solve; returns ``(y, CGInfo)``. Not differentiable: its inputs must be
+        constants."""
+        _, filt, op, precond = self._ops()
+        if self.method == "dense":
+            return _dense_solve(op, r)
+        y0 = jnp.zeros_like(r) if guess is None else filt(guess)
+        return pcg(op, r, precond, y0, tol=tol, max_iter=max_iter)
+
+
+def filtered_system(structure, blocks, S, *, coarse: CoarseSpace | None = None, filtered_at=None,
+                    method: str = "mpcg") -> FilteredSystem:
+    """Â and its preconditioner for A in :mod:`clothjax.sparse` storage and the filters
+    ``S (n, 3, 3)``; ``coarse``, ``filtered_at``, ``method`` as in :func:`filtered_solve`."""
+    S = lax.stop_gradient(S)
+    eye = jnp.eye(3, dtype=blocks.dtype)
+    A_diag = to_rows(diagonal_blocks(structure, blocks))
+    S9 = to_rows(S)
+    P9 = vec3.inv(vec3.matmul(vec3.matmul(S9, A_diag), S9) + eye[:, :, None] - S9)
+    # The filtered operator and the preconditioner are constants of the solve: its derivative
+    # comes from dA·Δv, never from them.
+    at = None if filtered_at is None else jnp.asarray(filtered_at)
+    if at is not None and structure.offsets is not None:
+        B = filtered_blocks_at(structure.cols, structure.offsets, blocks, S9, at)
+    else:
+        B = filtered_blocks(structure.cols, structure.offsets, structure.diag_k, blocks, S9)
+    B = lax.stop_gradient(B)
+    if coarse is None or method == "dense":
+        pre = (lax.stop_gradient(P9), None, None, None, at)
+    else:
+        factor, ok = coarse_factor(coarse, B, S9, at)
+        pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok, at)
+    return FilteredSystem(cols=structure.cols, diag_k=structure.diag_k, blocks=blocks, B=B, S9=S9, pre=pre,
+                          offsets=structure.offsets, method=method)
+
+
 def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                    derivative_tol: float | None = None, max_iter: int = 1500,
                    method: str = "mpcg", product=None, coarse: CoarseSpace | None = None,
@@ -441,12 +517,7 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     if derivative_precision not in DERIVATIVE_PRECISIONS:
         raise ValueError(f"filtered_solve: derivative_precision must be one of {DERIVATIVE_PRECISIONS}, "
                          f"got {derivative_precision!r}")
-    S = lax.stop_gradient(S)
     n = b.shape[0]
-    eye = jnp.eye(3, dtype=b.dtype)
-    A_diag = to_rows(diagonal_blocks(structure, blocks))
-    S9 = to_rows(S)
-    P9 = vec3.inv(vec3.matmul(vec3.matmul(S9, A_diag), S9) + eye[:, :, None] - S9)
     guess = jnp.zeros_like(b) if guess is None else lax.stop_gradient(guess)
     product_fn, product_args = (None, None) if product is None else product
     if product is not None:
@@ -454,19 +525,7 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
     d_tol = float(tol if derivative_tol is None else derivative_tol)
     if not (0 < d_tol < 1):
         raise ValueError(f"filtered_solve: derivative_tol must be in (0, 1), got {derivative_tol!r}")
-    # The filtered operator and the preconditioner are constants of the solve: its derivative
-    # comes from dA·Δv, never from them.
-    at = None if filtered_at is None else jnp.asarray(filtered_at)
-    if at is not None and structure.offsets is not None:
-        B = filtered_blocks_at(structure.cols, structure.offsets, blocks, S9, at)
-    else:
-        B = filtered_blocks(structure.cols, structure.offsets, structure.diag_k, blocks, S9)
-    B = lax.stop_gradient(B)
-    if coarse is None or method == "dense":
-        pre = (lax.stop_gradient(P9), None, None, None, at)
-    else:
-        factor, ok = coarse_factor(coarse, B, S9, at)
-        pre = (lax.stop_gradient(P9), coarse, lax.stop_gradient(factor), ok, at)
+    system = filtered_system(structure, blocks, S, coarse=coarse, filtered_at=filtered_at, method=method)
     if shift is not None and shift.shape != b.shape:
         raise ValueError(f"filtered_solve: shift must have the right-hand side's shape {b.shape}, "
                          f"got {shift.shape}")
@@ -475,8 +534,9 @@ def filtered_solve(structure, blocks, b, S, z, guess=None, *, tol: float = 1e-2,
                          f"got {derivative_carry.shape}")
     dv, info, carry = _solve(structure.offsets, (float(tol), int(max_iter), method, d_tol, derivative_precision),
                              product_fn,
-                             structure.cols, structure.diag_k, blocks, B, b.T, z.T, S9, pre, guess.T,
-                             product_args, derivative_carry, None if shift is None else shift.T)
+                             structure.cols, structure.diag_k, system.blocks, system.B, b.T, z.T, system.S9,
+                             system.pre, guess.T, product_args, derivative_carry,
+                             None if shift is None else shift.T)
     if derivative_carry is None:
         return dv.T.reshape(n, 3), info
     return dv.T.reshape(n, 3), info, carry

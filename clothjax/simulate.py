@@ -15,7 +15,7 @@ from .forces import FORCE_TERMS, force_terms_finite
 from .model import ClothModel, Control, State, no_control
 from .mpcg import SOLUTION_NAME
 from .params import ClothParams
-from .results import (FAILURE_TERMS, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError,
+from .results import (FAILURE_TERMS, NEWTON_FAILED, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError,
                       describe_failure)
 from .step import SolverConfig, StepStats, step_carrying
 
@@ -27,9 +27,10 @@ class Rollout(eqx.Module):
     x, v: ``(n_frames, n_vert, 3)`` positions (m) and velocities (m/s) at the frames.
     stats: :class:`~clothjax.step.StepStats` with ``(n_steps,)`` leaves.
     final_state: the :class:`~clothjax.model.State` after the last step.
-    result: ``SUCCESS`` (0), ``NONFINITE`` (1) or ``SOLVE_FAILED`` (2: an MPCG solve broke
+    result: ``SUCCESS`` (0), ``NONFINITE`` (1), ``SOLVE_FAILED`` (2: an MPCG solve broke
         down — its final relative residual exceeded 1, i.e. the system was not positive
-        definite — and its result was discarded).
+        definite — and its result was discarded) or ``NEWTON_FAILED`` (3: with
+        ``SolverConfig.newton_iterations``, a step did not converge; its result was discarded).
     failed_step: first step whose result was non-finite (−1 if none); the state is
         frozen at the last finite one from then on.
     failed_term: index into :data:`~clothjax.results.FAILURE_TERMS` (−1 if none).
@@ -75,13 +76,15 @@ def _guarded_step(model, params, control, dt, cfg, carry: _Carry):
     # down (an indefinite system); its result is discarded like a non-finite one.
     solved = stats.cg_residual <= 1.0
     forces_ok = stats.forces_finite
+    converged = stats.newton_converged
     # new.v = v + Δv (v finite), so a non-finite solve shows in new.v.
-    ok = checkpoint_name(jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v)) & forces_ok & solved,
-                         STEP_OK_NAME)
+    ok = checkpoint_name(jnp.all(jnp.isfinite(new.x)) & jnp.all(jnp.isfinite(new.v)) & forces_ok & solved
+                         & converged, STEP_OK_NAME)
     already = carry.failed_step >= 0
     # Which force term exploded is worked out once, after the rollout (_name_failed_term).
     term = jnp.where(forces_ok, FAILURE_TERMS.index("linear solve"), _FORCE_TERM_PENDING)
-    code = jnp.where(forces_ok & ~solved, SOLVE_FAILED, NONFINITE)
+    code = jnp.where(forces_ok & ~solved, SOLVE_FAILED,
+                     jnp.where(forces_ok & ~converged, NEWTON_FAILED, NONFINITE))
     newly = ~ok & ~already
     keep = ~ok | already
     state = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), carry.state, new)

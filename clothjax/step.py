@@ -14,9 +14,10 @@ from jaxtyping import Array, Bool, Float, Int
 from .colliders import hard_colliders, nearest_contact, smooth_colliders
 from .forces import (JACOBIANS, bend_blocks, element_product, element_terms, projected_product, stiffness_product,
                      triangle_blocks, vertex_masses)
-from .integrators import INTEGRATORS, U_IS_C_TIMES_V, coefficients
+from .integrators import INTEGRATORS, U_IS_C_TIMES_V, coefficients, stage
 from .model import ClothModel, Control, State
-from .mpcg import DERIVATIVE_PRECISIONS, filtered_solve
+from .mpcg import DERIVATIVE_PRECISIONS, CGInfo, filtered_solve, filtered_system
+from .newton import newton_solve
 from .smooth_contact import contact_matrix, contact_product, contact_stiffness_product, contact_terms
 from . import layout as lay
 from .sparse import assemble, matvec_cols
@@ -66,6 +67,18 @@ class SolverConfig:
         numerical damping.
     implicit_drag: drag's velocity Jacobian in the solve (default ``True``); ``False``: drag is
         an explicit force, as in Freecloth (:mod:`clothjax.air_drag`).
+    newton_iterations: at most this many Newton corrections after the linearised solve, which
+        converge the step to the exact implicit scheme's (:mod:`clothjax.newton`), so that BDF2
+        and midpoint are second order and midpoint near-conservative with either ``jacobian``.
+        Each correction is one force evaluation and one MPCG solve with the step's matrix; the
+        converged step takes every force at its evaluation point, so ``damping_curvature``
+        and ``implicit_drag`` then change only how fast it converges. Derivatives are the
+        exact implicit step's (implicit function theorem). Default 0: the linearised step.
+    newton_tol: the corrections stop when the nonlinear residual, in the preconditioner's norm
+        (as ``cg_tol``), is below ``newton_tol`` times the larger of the linearised system's
+        right-hand side and the step's gravity impulse (which keeps a cloth at rest, whose
+        right-hand side vanishes, measurable). A step that does not get there is a failure,
+        ``NEWTON_FAILED``; ``StepStats`` reports the iterations and residual.
 
     Raises ``ValueError`` naming the field for a value outside these.
     """
@@ -82,6 +95,8 @@ class SolverConfig:
     derivative_precision: str = "mixed"
     damping_curvature: bool = False
     implicit_drag: bool = True
+    newton_iterations: int = 0
+    newton_tol: float = 1e-6
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -112,12 +127,23 @@ class SolverConfig:
         for name in ("damping_curvature", "implicit_drag"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"SolverConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if (isinstance(self.newton_iterations, bool) or int(self.newton_iterations) != self.newton_iterations
+                or self.newton_iterations < 0):
+            raise ValueError("SolverConfig.newton_iterations must be a non-negative integer, "
+                             f"got {self.newton_iterations!r}")
+        if not (0 < self.newton_tol < 1):
+            raise ValueError(f"SolverConfig.newton_tol must be in (0, 1), got {self.newton_tol!r}")
 
 
 class StepStats(eqx.Module):
     """Statistics of one step (scalars; stacked to ``(n_steps,)`` by a rollout).
 
-    Energies (J) are those of the state at the *start* of the step, time ``t``.
+    Energies (J) are those of the state at the *start* of the step, time ``t``. The CG
+    figures are over the step's solves (with Newton corrections: iterations summed, the
+    largest final relative residual, all converged). ``newton_iterations``: corrections
+    applied; ``newton_residual``: the final relative nonlinear residual (NaN: not measured,
+    without Newton corrections); ``newton_converged``: it met ``SolverConfig.newton_tol``
+    (``True`` without Newton corrections).
     """
 
     t: Float[Array, ""]
@@ -132,6 +158,9 @@ class StepStats(eqx.Module):
     n_contacts: Int[Array, ""]
     max_stretch_change: Float[Array, ""]
     forces_finite: Bool[Array, ""]
+    newton_iterations: Int[Array, ""]
+    newton_residual: Float[Array, ""]
+    newton_converged: Bool[Array, ""]
 
     @property
     def e_total(self):
@@ -210,6 +239,46 @@ def _apply_system_jvp(offsets, product_fn, primals, tangents):
     return y, jax.jvp(product_fn, (args, u.T), (d_args, du.T))[1].T
 
 
+def _step_residual(dv, args):
+    """The implicit scheme's residual R(Δv) = M(Δv − m) − γ f(x_s, v_s) ``(3, n)`` (N·s) for
+    ``dv (3, n)``, every force (smooth contact's too) at the scheme's point (x_s, v_s)
+    (:func:`clothjax.integrators.stage`); ``args = (model, params, x, v, Linearised, h)``."""
+    model, params, x, v, lin, h = args
+    x_s, v_s = stage(lin, x, v, dv.T, h)
+    f = element_terms(model, params, x_s, v_s, bend_hessian=False).f
+    smooth = smooth_colliders(model.colliders)
+    if smooth:
+        f = f + contact_terms(smooth, model.mesh.vertex_area.astype(x.dtype), model.contact_thickness.astype(x.dtype),
+                              x_s, v_s).f
+    m = vertex_masses(model.mesh, params).astype(x.dtype)
+    return (m[:, None] * (dv.T - lin.m_term) - lin.gamma * f).T
+
+
+def _converged_step(model, params, state, lin, h, blocks, rhs, shift, S, z, guess, coarse, filtered_at, cfg):
+    """The linearised step's Δv (MPCG from ``guess``) converged by Newton corrections with the
+    same filtered matrix (:func:`clothjax.newton.newton_solve`); returns ``(Δv (n, 3), CGInfo
+    over all the step's solves, NewtonInfo, the residual's args)``. Only the converged Δv is
+    differentiated (implicitly), so everything before it enters as a constant."""
+    sg = lax.stop_gradient
+    system = filtered_system(model.structure, sg(blocks), S, coarse=coarse, filtered_at=filtered_at,
+                             method=cfg.method)
+    b = sg(rhs).T if shift is None else sg(rhs).T - system.apply(sg(shift).T)
+    z_rows = sg(z).T
+    r = system.filter(b - system.apply(z_rows))
+    y, lin_info = system.solve(r, tol=cfg.cg_tol, max_iter=cfg.cg_max_iter, guess=sg(guess).T - z_rows)
+    m = vertex_masses(model.mesh, params).astype(rhs.dtype)
+    gravity_impulse = system.filter(sg(lin.gamma * m[:, None] * model.gravity.astype(rhs.dtype)).T)
+    ref = jnp.maximum(system.norm2(r), system.norm2(gravity_impulse))
+    args = (model, params, state.x, state.v, lin, h)
+    dv, newton = newton_solve(_step_residual, system, z_rows + y, z.T, args, ref, tol=cfg.newton_tol,
+                              max_iter=cfg.newton_iterations, cg_tol=cfg.cg_tol, cg_max_iter=cfg.cg_max_iter,
+                              derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol))
+    info = CGInfo(iterations=lin_info.iterations + newton.cg_iterations,
+                  residual=jnp.maximum(lin_info.residual, newton.cg_residual),
+                  converged=lin_info.converged & newton.cg_converged)
+    return dv.T, info, newton, args
+
+
 def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
     """Advance ``state`` by ``dt`` seconds; returns ``(new_state, StepStats)``."""
     new_state, stats, _ = step_carrying(model, params, state, control, dt, cfg, None)
@@ -274,25 +343,36 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
 
     S, z, in_contact, normal, mu = _constraints(model, control, state, lin, h)
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
-    dv, info, *carry = filtered_solve(
-        st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
-        derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol), max_iter=cfg.cg_max_iter,
-        method=cfg.method, product=product,
-        coarse=model.coarse if cfg.preconditioner == "two_level" else None,
-        # Without hard colliders S differs from I only at the model's constrained vertices and
-        # the handles.
-        filtered_at=None if hard else jnp.concatenate(
-            [model.constrained, control.vertices.astype(model.constrained.dtype)]),
-        derivative_carry=derivative_carry, derivative_precision=cfg.derivative_precision,
-        shift=shift)
+    coarse = model.coarse if cfg.preconditioner == "two_level" else None
+    # Without hard colliders S differs from I only at the model's constrained vertices and the
+    # handles.
+    filtered_at = None if hard else jnp.concatenate([model.constrained,
+                                                     control.vertices.astype(model.constrained.dtype)])
+    newton = None
+    if cfg.newton_iterations:
+        dv, info, newton, residual_args = _converged_step(model, params, state, lin, h, blocks, rhs, shift,
+                                                          S, z, guess, coarse, filtered_at, cfg)
+        carry = [] if derivative_carry is None else [derivative_carry]
+    else:
+        dv, info, *carry = filtered_solve(
+            st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
+            derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol), max_iter=cfg.cg_max_iter,
+            method=cfg.method, product=product, coarse=coarse, filtered_at=filtered_at,
+            derivative_carry=derivative_carry, derivative_precision=cfg.derivative_precision,
+            shift=shift)
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if hard:
         # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s: A(Δv + s) − rhs,
-        # the full right-hand side being rhs − A·shift.
-        u = dv if shift is None else dv + shift
-        Au = _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], u.T).T
-        J_n = jnp.where(in_contact, jnp.sum((Au - rhs) * normal, axis=1), 0.0)
+        # the full right-hand side being rhs − A·shift; of the nonlinear one, R(Δv), when the
+        # step is converged.
+        if newton is None:
+            u = dv if shift is None else dv + shift
+            Au = _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], u.T).T
+            residual = Au - rhs
+        else:
+            residual = _step_residual(dv.T, residual_args).T
+        J_n = jnp.where(in_contact, jnp.sum(residual * normal, axis=1), 0.0)
         vn = jnp.sum(v_new * normal, axis=1, keepdims=True)
         vt = v_new - vn * normal
         vt_norm = jnp.sqrt(jnp.sum(vt * vt, axis=1) + 1e-30)
@@ -315,6 +395,9 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
         n_contacts=jnp.sum(in_contact) + (contact.n_engaged if smooth else 0),
         max_stretch_change=dstretch,
         forces_finite=terms.finite,
+        newton_iterations=jnp.zeros((), jnp.int32) if newton is None else newton.iterations,
+        newton_residual=jnp.full((), jnp.nan, x.dtype) if newton is None else newton.residual,
+        newton_converged=jnp.ones((), bool) if newton is None else newton.converged,
     )
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
                       has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv,

@@ -1,0 +1,202 @@
+"""Newton iterations that converge an implicit step, differentiated implicitly.
+
+The linearised step (:mod:`clothjax.integrators`) is one linear solve. The implicit scheme
+itself asks for the root Δv* of its nonlinear residual (momentum, N·s)
+
+    R(Δv) = M (Δv − m) − γ f(x + u + (βh²/γ) Δv,  v + (αh/γ) Δv)
+
+(the force at the step's end for backward Euler and BDF2, at its midpoint for the midpoint
+rule), whose Jacobian J = ∂R/∂Δv = M − βh² ∂f/∂x − αh ∂f/∂v is the step's matrix A taken at
+the evaluation point with every term of ∂f. :func:`newton_solve` starts from the linearised
+step's solution Δv₀ and applies simplified Newton corrections (Hairer & Wanner, *Solving ODEs
+II*, §IV.8: the matrix of the step's start)
+
+    Â δ = −S R(Δvₖ),   Δvₖ₊₁ = Δvₖ + δ,     (I − S) δ = 0,
+
+with the step's own filtered matrix Â (:class:`clothjax.mpcg.FilteredSystem`, exact or
+projected Jacobian, assembled once), each by MPCG to ``cg_tol``: an inexact Newton iteration.
+R is exact, so its fixed point is the exact implicit step whatever the matrix; the matrix
+sets only the rate, about ‖I − Â⁻¹Ĵ‖ + cg_tol (Ĵ = S J S + I − S at the solution), and with
+the projected Jacobian every correction is an SPD solve. The iteration stops when
+‖S R‖ ≤ tol·ref in the preconditioner's norm (the norm of MPCG's tolerance), ``ref`` given by
+the caller, or after ``max_iter`` corrections; :class:`NewtonInfo` says which.
+
+**Derivatives** are those of the exact implicit step, by the implicit function theorem, never
+of the iterations: from S R(Δv*(θ), θ) = 0 and (I − S) Δv* = z(θ),
+
+    dΔv = dz + y,    Ĵ y = −S (∂R/∂θ·dθ + J dz).
+
+J is not symmetric (the damping forces' and drag's dependence on x) and need not be
+definite, so MPCG cannot solve this alone; it is solved by the same preconditioned iteration
+as the forward corrections, y ← y + Â⁻¹ (r − Ĵ y) (Richardson's iteration with the SPD Â
+as preconditioner, MPCG at ``cg_tol`` inside), which converges at the forward iteration's
+asymptotic rate. Reverse mode solves Ĵᵀ λ = ȳ by the same iteration (Â is symmetric) as the
+transpose of ``lax.custom_linear_solve``. J's products are the linearisation of R, so they
+use the forces' own derivative rules (:mod:`clothjax.forces`, :mod:`clothjax.forces_vjp`),
+transposed by JAX in reverse mode. A derivative iteration that does not reach its tolerance
+within :data:`MAX_DERIVATIVE_ITERATIONS` gives NaN, so a derivative is never silently wrong.
+The converged Δv* is named :data:`clothjax.mpcg.SOLUTION_NAME`, so that a rematerialising
+rollout keeps it instead of iterating again.
+
+Vectors are ``(3, n_vert)`` component rows, as in :mod:`clothjax.mpcg`.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.ad_checkpoint import checkpoint_name
+
+from . import vec3
+from .custom_transpose import is_symbolic_zero as _is_zero
+from .mpcg import SOLUTION_NAME, FilteredSystem
+
+MAX_DERIVATIVE_ITERATIONS = 50
+"""Iterations of a tangent or cotangent solve before its derivative is NaN."""
+
+
+class NewtonInfo(NamedTuple):
+    """What :func:`newton_solve` did: Newton corrections applied, the final relative residual
+    ‖S R‖/ref (preconditioner's norm), whether it met ``tol``; the CG iterations of the
+    corrections (summed), their largest final relative CG residual (0 with no correction),
+    whether all of them converged."""
+
+    iterations: jax.Array
+    residual: jax.Array
+    converged: jax.Array
+    cg_iterations: jax.Array
+    cg_residual: jax.Array
+    cg_converged: jax.Array
+
+
+def _relative(d, ref):
+    """√(d/ref); 0/0 is 0, d/0 is inf; NaN stays NaN."""
+    safe = jnp.where(ref > 0, ref, 1.0)
+    return jnp.where(ref > 0, jnp.sqrt(d / safe), jnp.where(d == 0, 0.0, jnp.inf))
+
+
+def newton_solve(residual_fn, system: FilteredSystem, dv0, z, args, ref, *, tol: float, max_iter: int,
+                 cg_tol: float, cg_max_iter: int, derivative_tol: float):
+    """Converge ``dv0 (3, n)`` to the root of ``S residual_fn(Δv, args)``; returns ``(Δv*, NewtonInfo)``.
+
+    Args:
+        residual_fn: ``(Δv (3, n), args) -> R (3, n)``, the unfiltered residual, smooth in both
+            (hashable: it is static).
+        system: the step's filtered matrix and preconditioner (a constant of differentiation).
+        dv0: the starting point, with (I − S) dv0 = z (a constant of differentiation).
+        z: ``(3, n)`` the prescribed changes in the constrained directions; its tangent is dΔv's
+            there.
+        args: pytree of R's differentiable inputs (parameters, state, coefficients, the model).
+        ref: the scale of ‖S R‖² in the preconditioner's norm that ``tol`` is relative to.
+        tol, max_iter: the stopping test ‖S R‖ ≤ tol·√ref and the cap on corrections.
+        cg_tol, cg_max_iter: each MPCG solve's tolerance and iteration cap.
+        derivative_tol: relative tolerance of the tangent and cotangent solves.
+    """
+    options = (float(tol), int(max_iter), float(cg_tol), int(cg_max_iter), float(derivative_tol))
+    return _newton(residual_fn, options, system, lax.stop_gradient(dv0), z, args, lax.stop_gradient(ref))
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _newton(residual_fn, options, system, dv0, z, args, ref):
+    tol, max_iter, cg_tol, cg_max_iter, _ = options
+    target = tol**2 * ref
+
+    def filtered_residual(dv):
+        r = system.filter(residual_fn(dv, args))
+        return r, system.norm2(r)
+
+    def cond(c):
+        _, _, d, k, *_ = c
+        return (k < max_iter) & (d > target) & jnp.isfinite(d)
+
+    def body(c):
+        dv, r, _, k, cg_it, cg_res, cg_ok = c
+        delta, info = system.solve(-r, tol=cg_tol, max_iter=cg_max_iter)
+        dv = dv + delta
+        r, d = filtered_residual(dv)
+        return (dv, r, d, k + 1, cg_it + info.iterations, jnp.maximum(cg_res, info.residual),
+                cg_ok & info.converged)
+
+    r0, d0 = filtered_residual(dv0)
+    zero = jnp.zeros((), jnp.int32)
+    dv, _, d, k, cg_it, cg_res, cg_ok = lax.while_loop(
+        cond, body, (dv0, r0, d0, zero, zero, jnp.zeros((), d0.dtype), jnp.ones((), bool)))
+    rel = _relative(d, ref)
+    return dv, NewtonInfo(iterations=k, residual=rel, converged=rel <= tol, cg_iterations=cg_it,
+                          cg_residual=cg_res, cg_converged=cg_ok)
+
+
+def _partial_jvp(fn, primals, tangents):
+    """The tangent of ``fn(*primals)`` along ``tangents``, over the leaves that have one: the
+    others (symbolic zeros) enter as constants, so that the forces' derivative rules see them as
+    such (:func:`clothjax.forces._linear_jvp`)."""
+    leaves, tree = jax.tree_util.tree_flatten(primals)
+    d_leaves = jax.tree_util.tree_leaves(tangents, is_leaf=_is_zero)
+    live = [i for i, t in enumerate(d_leaves) if not _is_zero(t)]
+
+    def f(*vals):
+        full = list(leaves)
+        for i, val in zip(live, vals):
+            full[i] = val
+        return fn(*jax.tree_util.tree_unflatten(tree, full))
+
+    if not live:
+        return None
+    return jax.jvp(f, tuple(leaves[i] for i in live), tuple(d_leaves[i] for i in live))[1]
+
+
+def _richardson(system: FilteredSystem, op, b, *, tol, cg_tol, cg_max_iter):
+    """y with op(y) = b to ``tol`` relative to b in the preconditioner's norm, by
+    y ← y + Â⁻¹(b − op(y)) from 0; NaN where it does not get there within
+    :data:`MAX_DERIVATIVE_ITERATIONS`. ``b`` is scaled by its largest entry first (tiny
+    tangents cannot underflow the norms)."""
+    scale = jnp.max(jnp.abs(b))
+    safe = jnp.where(scale > 0, scale, 1.0)
+    b = b / safe
+    d0 = system.norm2(b)
+
+    def cond(c):
+        _, _, d, k = c
+        return (k < MAX_DERIVATIVE_ITERATIONS) & (d > tol**2 * d0)
+
+    def body(c):
+        y, r, _, k = c
+        s, _ = system.solve(r, tol=cg_tol, max_iter=cg_max_iter)
+        y = y + s
+        r = b - op(y)
+        return y, r, system.norm2(r), k + 1
+
+    y, _, d, _ = lax.while_loop(cond, body, (jnp.zeros_like(b), b, d0, jnp.zeros((), jnp.int32)))
+    return jnp.where(d <= tol**2 * d0, y, jnp.nan) * safe
+
+
+@partial(_newton.defjvp, symbolic_zeros=True)
+def _newton_jvp(residual_fn, options, primals, tangents):
+    system, dv0, z, args, ref = primals
+    _, _, dz, d_args, _ = tangents
+    dv, info = _newton(residual_fn, options, *primals)
+    # Named so that a rematerialising caller can keep Δv* instead of iterating again.
+    dv = checkpoint_name(dv, SOLUTION_NAME)
+    _, _, cg_tol, cg_max_iter, derivative_tol = options
+    zero_info = NewtonInfo(np.zeros((), jax.dtypes.float0), jnp.zeros_like(info.residual),
+                           np.zeros((), jax.dtypes.float0), np.zeros((), jax.dtypes.float0),
+                           jnp.zeros_like(info.cg_residual), np.zeros((), jax.dtypes.float0))
+    # ∂R/∂Δv·dz + ∂R/∂θ·dθ in one tangent of R.
+    dR = _partial_jvp(residual_fn, (dv, args), (dz, d_args))
+    if dR is None:
+        return (dv, info), (jnp.zeros_like(dv), zero_info)
+    _, jac = jax.linearize(lambda d: residual_fn(d, args), dv)
+
+    def op(y):
+        # Ĵ y = S J S y + (I − S) y.
+        Sy = vec3.matvec(system.S9, y)
+        return system.filter(jac(Sy)) + (y - Sy)
+
+    solve = partial(_richardson, system, tol=derivative_tol, cg_tol=cg_tol, cg_max_iter=cg_max_iter)
+    y = lax.custom_linear_solve(op, -system.filter(dR), lambda o, b: solve(o, b), lambda o, b: solve(o, b))
+    return (dv, info), (y if _is_zero(dz) else dz + y, zero_info)
