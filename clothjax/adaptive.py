@@ -52,7 +52,7 @@ def simulate_adaptive(model: ClothModel, params, state0: State, control: Control
 
     A step is rejected (and retried at half the size) when any triangle's stretch
     changes by more than ``stretch_limit``, when the result is non-finite, or when
-    MPCG did not converge; after ``grow_after`` accepted steps in a row the step
+    MPCG (or, with ``solver.newton_iterations``, Newton) did not converge; after ``grow_after`` accepted steps in a row the step
     doubles, up to ``dt_max``. Raises :class:`SimulationError` below ``dt_min``.
     """
     for name, val in (("t_end", t_end), ("dt_init", dt_init), ("dt_max", dt_max), ("dt_min", dt_min),
@@ -70,6 +70,7 @@ def simulate_adaptive(model: ClothModel, params, state0: State, control: Control
         h = min(dt, t_end - float(state.t))
         new, stats = _step(model, params, state, control, jnp.asarray(h, state.x.dtype), solver)
         ok = (bool(np.all(np.isfinite(np.asarray(new.x)))) and bool(stats.cg_converged)
+              and bool(stats.newton_converged)
               and float(stats.max_stretch_change) <= stretch_limit)
         if not ok:
             rejected += 1

@@ -42,6 +42,26 @@ def is_symbolic_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
 
+def partial_jvp(fn, primals: tuple, tangents: tuple):
+    """The tangent of ``fn(*primals)`` along ``tangents`` (pytrees like ``primals``, as a
+    ``symbolic_zeros=True`` rule receives them), taken over the leaves that have a tangent only:
+    the others enter as constants, so that a function with its own derivative rule sees their
+    tangents as symbolic zeros. ``None`` when no leaf has one."""
+    leaves, tree = jax.tree_util.tree_flatten(primals)
+    d_leaves = jax.tree_util.tree_leaves(tangents, is_leaf=is_symbolic_zero)
+    live = [i for i, t in enumerate(d_leaves) if not is_symbolic_zero(t)]
+    if not live:
+        return None
+
+    def f(*vals):
+        full = list(leaves)
+        for i, val in zip(live, vals):
+            full[i] = val
+        return fn(*jax.tree_util.tree_unflatten(tree, full))
+
+    return jax.jvp(f, tuple(leaves[i] for i in live), tuple(d_leaves[i] for i in live))[1]
+
+
 def linear(fun, fun_transpose, residuals, linear_args):
     """``fun(residuals, linear_args)``, linear in ``linear_args``, whose transpose with respect
     to them is ``fun_transpose(residuals, cotangents)`` (``jax.custom_derivatives.linear_call``).

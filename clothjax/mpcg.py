@@ -58,7 +58,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from . import vec3
 from .coarse import CoarseSpace, coarse_correction, coarse_factor, coarse_inverse
-from .custom_transpose import is_symbolic_zero as _is_zero
+from .custom_transpose import is_symbolic_zero as _is_zero, partial_jvp
 from .sparse import diagonal_blocks, matvec_banded, matvec_cols, shifted, unfold_symmetric
 
 
@@ -311,22 +311,11 @@ def _dense(t, like):
 
 
 def _product_tangent(product_fn, args, d_args, u):
-    """dA·u, the tangent of ``product_fn(args, u)`` along ``d_args``, taken over the leaves that
-    have a tangent only: the others enter as constants, so that a product with its own derivative
-    rule sees their tangents as symbolic zeros (:func:`clothjax.forces.projected_product`)."""
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    d_leaves = jax.tree_util.tree_leaves(d_args, is_leaf=_is_zero)
-    live = [i for i, t in enumerate(d_leaves) if not _is_zero(t)]
-
-    def f(*vals):
-        full = list(leaves)
-        for i, val in zip(live, vals):
-            full[i] = val
-        return product_fn(jax.tree_util.tree_unflatten(tree, full), u.T).T
-
-    if not live:
-        return jnp.zeros_like(u)
-    return jax.jvp(f, tuple(leaves[i] for i in live), tuple(d_leaves[i] for i in live))[1]
+    """dA·u, the tangent of ``product_fn(args, u)`` along ``d_args`` over the leaves that have a
+    tangent (:func:`clothjax.custom_transpose.partial_jvp`), so that a product with its own
+    derivative rule sees the others as symbolic zeros (:func:`clothjax.forces.projected_product`)."""
+    du = partial_jvp(lambda a: product_fn(a, u.T).T, (args,), (d_args,))
+    return jnp.zeros_like(u) if du is None else du
 
 
 @partial(_solve.defjvp, symbolic_zeros=True)

@@ -16,10 +16,16 @@ II*, §IV.8: the matrix of the step's start)
 with the step's own filtered matrix Â (:class:`clothjax.mpcg.FilteredSystem`, exact or
 projected Jacobian, assembled once), each by MPCG to ``cg_tol``: an inexact Newton iteration.
 R is exact, so its fixed point is the exact implicit step whatever the matrix; the matrix
-sets only the rate, about ‖I − Â⁻¹Ĵ‖ + cg_tol (Ĵ = S J S + I − S at the solution), and with
-the projected Jacobian every correction is an SPD solve. The iteration stops when
-‖S R‖ ≤ tol·ref in the preconditioner's norm (the norm of MPCG's tolerance), ``ref`` given by
-the caller, or after ``max_iter`` corrections; :class:`NewtonInfo` says which.
+sets only the rate, the spectral radius of I − Â⁻¹Ĵ (Ĵ = S J S + I − S at the solution) plus
+about ``cg_tol``, and with the projected Jacobian every correction is an SPD solve. The rate is
+good (0.01–0.2 per correction) when βh² times what Â leaves out of Ĵ (the curvature terms the
+projection drops, and the change of ∂f over the step) is small against A; it degrades as h²
+grows, and the iteration diverges where Ĵ is indefinite (strongly compressed stiff cloth, where
+the exact linear solve breaks down too). The iteration stops when ‖S R‖ ≤ tol·√ref in the
+preconditioner's norm (the norm of MPCG's tolerance), ``ref`` given by the caller, or after
+``max_iter`` corrections, or at a non-finite residual; :class:`NewtonInfo` says which. R is a
+difference of nearly cancelling momenta, so ``tol`` has a floor of roundoff: about 1e-11 in
+float64, 1e-5 in float32 (more for stiff cloth at small steps).
 
 **Derivatives** are those of the exact implicit step, by the implicit function theorem, never
 of the iterations: from S R(Δv*(θ), θ) = 0 and (I − S) Δv* = z(θ),
@@ -29,14 +35,15 @@ of the iterations: from S R(Δv*(θ), θ) = 0 and (I − S) Δv* = z(θ),
 J is not symmetric (the damping forces' and drag's dependence on x) and need not be
 definite, so MPCG cannot solve this alone; it is solved by the same preconditioned iteration
 as the forward corrections, y ← y + Â⁻¹ (r − Ĵ y) (Richardson's iteration with the SPD Â
-as preconditioner, MPCG at ``cg_tol`` inside), which converges at the forward iteration's
-asymptotic rate. Reverse mode solves Ĵᵀ λ = ȳ by the same iteration (Â is symmetric) as the
-transpose of ``lax.custom_linear_solve``. J's products are the linearisation of R, so they
-use the forces' own derivative rules (:mod:`clothjax.forces`, :mod:`clothjax.forces_vjp`),
-transposed by JAX in reverse mode. A derivative iteration that does not reach its tolerance
-within :data:`MAX_DERIVATIVE_ITERATIONS` gives NaN, so a derivative is never silently wrong.
-The converged Δv* is named :data:`clothjax.mpcg.SOLUTION_NAME`, so that a rematerialising
-rollout keeps it instead of iterating again.
+as preconditioner, MPCG at ``cg_tol`` inside, in the working precision), which converges at
+the forward iteration's rate. Reverse mode solves Ĵᵀ λ = ȳ by the same iteration (Â is
+symmetric, and Â⁻¹Ĵᵀ has Â⁻¹Ĵ's spectrum) as the transpose of ``lax.custom_linear_solve``.
+J's products are the linearisation of R, so they use the forces' own derivative rules
+(:mod:`clothjax.forces`, :mod:`clothjax.forces_vjp`), transposed by JAX in reverse mode. A
+derivative iteration that does not reach its tolerance within
+:data:`MAX_DERIVATIVE_ITERATIONS` gives NaN, so a derivative is never silently wrong. The
+converged Δv* is named :data:`clothjax.mpcg.SOLUTION_NAME`, so that a rematerialising rollout
+keeps it instead of iterating again.
 
 Vectors are ``(3, n_vert)`` component rows, as in :mod:`clothjax.mpcg`.
 """
@@ -53,9 +60,10 @@ from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 
 from . import vec3
-from .custom_transpose import is_symbolic_zero as _is_zero
+from .custom_transpose import is_symbolic_zero as _is_zero, partial_jvp
 from .mpcg import SOLUTION_NAME, FilteredSystem
 
+_REBUILD = [None]
 MAX_DERIVATIVE_ITERATIONS = 50
 """Iterations of a tangent or cotangent solve before its derivative is NaN."""
 
@@ -116,7 +124,8 @@ def _newton(residual_fn, options, system, dv0, z, args, ref):
 
     def body(c):
         dv, r, _, k, cg_it, cg_res, cg_ok = c
-        delta, info = system.solve(-r, tol=cg_tol, max_iter=cg_max_iter)
+        sys_k = system if _REBUILD[0] is None else _REBUILD[0](dv)
+        delta, info = sys_k.solve(-r, tol=cg_tol, max_iter=cg_max_iter)
         dv = dv + delta
         r, d = filtered_residual(dv)
         return (dv, r, d, k + 1, cg_it + info.iterations, jnp.maximum(cg_res, info.residual),
@@ -129,25 +138,6 @@ def _newton(residual_fn, options, system, dv0, z, args, ref):
     rel = _relative(d, ref)
     return dv, NewtonInfo(iterations=k, residual=rel, converged=rel <= tol, cg_iterations=cg_it,
                           cg_residual=cg_res, cg_converged=cg_ok)
-
-
-def _partial_jvp(fn, primals, tangents):
-    """The tangent of ``fn(*primals)`` along ``tangents``, over the leaves that have one: the
-    others (symbolic zeros) enter as constants, so that the forces' derivative rules see them as
-    such (:func:`clothjax.forces._linear_jvp`)."""
-    leaves, tree = jax.tree_util.tree_flatten(primals)
-    d_leaves = jax.tree_util.tree_leaves(tangents, is_leaf=_is_zero)
-    live = [i for i, t in enumerate(d_leaves) if not _is_zero(t)]
-
-    def f(*vals):
-        full = list(leaves)
-        for i, val in zip(live, vals):
-            full[i] = val
-        return fn(*jax.tree_util.tree_unflatten(tree, full))
-
-    if not live:
-        return None
-    return jax.jvp(f, tuple(leaves[i] for i in live), tuple(d_leaves[i] for i in live))[1]
 
 
 def _richardson(system: FilteredSystem, op, b, *, tol, cg_tol, cg_max_iter):
@@ -183,11 +173,11 @@ def _newton_jvp(residual_fn, options, primals, tangents):
     # Named so that a rematerialising caller can keep Δv* instead of iterating again.
     dv = checkpoint_name(dv, SOLUTION_NAME)
     _, _, cg_tol, cg_max_iter, derivative_tol = options
-    zero_info = NewtonInfo(np.zeros((), jax.dtypes.float0), jnp.zeros_like(info.residual),
-                           np.zeros((), jax.dtypes.float0), np.zeros((), jax.dtypes.float0),
-                           jnp.zeros_like(info.cg_residual), np.zeros((), jax.dtypes.float0))
+    # The statistics are piecewise constant: zero tangents (float0 for the integer and boolean ones).
+    zero_info = NewtonInfo(*(jnp.zeros_like(a) if jnp.issubdtype(a.dtype, jnp.inexact)
+                             else np.zeros(a.shape, jax.dtypes.float0) for a in info))
     # ∂R/∂Δv·dz + ∂R/∂θ·dθ in one tangent of R.
-    dR = _partial_jvp(residual_fn, (dv, args), (dz, d_args))
+    dR = partial_jvp(residual_fn, (dv, args), (dz, d_args))
     if dR is None:
         return (dv, info), (jnp.zeros_like(dv), zero_info)
     _, jac = jax.linearize(lambda d: residual_fn(d, args), dv)
@@ -198,5 +188,5 @@ def _newton_jvp(residual_fn, options, primals, tangents):
         return system.filter(jac(Sy)) + (y - Sy)
 
     solve = partial(_richardson, system, tol=derivative_tol, cg_tol=cg_tol, cg_max_iter=cg_max_iter)
-    y = lax.custom_linear_solve(op, -system.filter(dR), lambda o, b: solve(o, b), lambda o, b: solve(o, b))
+    y = lax.custom_linear_solve(op, -system.filter(dR), solve, solve)
     return (dv, info), (y if _is_zero(dz) else dz + y, zero_info)

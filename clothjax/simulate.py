@@ -117,11 +117,13 @@ def _largest_divisor_at_most(n: int, k: int) -> int:
 
 def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, checkpoint_every,
              checkpoint_solutions=True, active_frames=None):
-    # Each step is rematerialised in reverse mode, except its MPCG solution Δv, which is
-    # saved: recomputing the step's residuals then costs element work, not another solve.
+    # Each step is rematerialised in reverse mode, except its solution Δv (MPCG's or Newton's)
+    # and its accepted flag, which are saved: recomputing the step's residuals then costs
+    # element work, not another solve (without the flag, its recomputation re-ran the Newton
+    # iterations, whose statistics it depends on).
     one_step = jax.checkpoint(
         lambda carry: _guarded_step(model, params, control, dt, cfg, carry),
-        policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME))
+        policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME, STEP_OK_NAME))
 
     def run_frame(carry):
         return jax.lax.scan(lambda c, __: one_step(c), carry, None, length=substeps)
@@ -207,8 +209,9 @@ def simulate(model: ClothModel, params: ClothParams, state0: State, control: Con
             may be traced: changing it does not recompile); later frames repeat the last
             simulated state, their step statistics are zero, and they cost nothing. A fit
             over a growing time window uses it to share one compiled rollout. ``None``: all.
-        throw: raise :class:`~clothjax.results.SimulationError` on NaN/Inf (naming the
-            step and force term); with ``throw=False`` inspect ``Rollout.result``.
+        throw: raise :class:`~clothjax.results.SimulationError` on a failure (NaN/Inf, naming
+            the step and force term; a broken-down solve; a step whose Newton iterations did
+            not converge); with ``throw=False`` inspect ``Rollout.result``.
 
     Works under ``jax.grad``, ``jax.jvp``, ``jax.jacfwd`` and ``jax.vmap`` with
     respect to ``params``, ``state0`` and ``dt``.
@@ -252,9 +255,14 @@ def _raise_on_failure(out: Rollout) -> Rollout:
         failed_step = int(out.failed_step)
     except jax.errors.ConcretizationTypeError:
         # Inside a user's jit/grad: the step number is not known on the host here.
-        msgs = ["simulation became non-finite: the " + t + " term exploded (run with "
-                "throw=False outside jit to get the step)" for t in FAILURE_TERMS]
-        return eqx.branched_error_if(out, out.failed_step >= 0, jnp.maximum(out.failed_term, 0), msgs)
+        later = " (run with throw=False outside jit to get the step)"
+        msgs = ["simulation became non-finite: the " + t + " term exploded" + later for t in FAILURE_TERMS]
+        msgs += ["simulation failed: an MPCG linear solve broke down" + later,
+                 "simulation failed: the Newton iterations did not converge a step" + later]
+        which = jnp.where(out.result == SOLVE_FAILED, len(FAILURE_TERMS),
+                          jnp.where(out.result == NEWTON_FAILED, len(FAILURE_TERMS) + 1,
+                                    jnp.maximum(out.failed_term, 0)))
+        return eqx.branched_error_if(out, out.failed_step >= 0, which, msgs)
     if failed_step >= 0:
         t = float(out.stats.t[failed_step]) if failed_step < out.stats.t.shape[0] else 0.0
         raise SimulationError(describe_failure(failed_step, int(out.failed_term), t, int(out.result)))

@@ -70,15 +70,19 @@ class SolverConfig:
     newton_iterations: at most this many Newton corrections after the linearised solve, which
         converge the step to the exact implicit scheme's (:mod:`clothjax.newton`), so that BDF2
         and midpoint are second order and midpoint near-conservative with either ``jacobian``.
-        Each correction is one force evaluation and one MPCG solve with the step's matrix; the
+        Each correction is one force evaluation and one MPCG solve with the step's matrix (the
+        projected one stays SPD); they converge linearly, faster at smaller steps, and not at
+        all where the exact Jacobian is indefinite (strongly compressed stiff cloth). The
         converged step takes every force at its evaluation point, so ``damping_curvature``
         and ``implicit_drag`` then change only how fast it converges. Derivatives are the
         exact implicit step's (implicit function theorem). Default 0: the linearised step.
     newton_tol: the corrections stop when the nonlinear residual, in the preconditioner's norm
         (as ``cg_tol``), is below ``newton_tol`` times the larger of the linearised system's
         right-hand side and the step's gravity impulse (which keeps a cloth at rest, whose
-        right-hand side vanishes, measurable). A step that does not get there is a failure,
-        ``NEWTON_FAILED``; ``StepStats`` reports the iterations and residual.
+        right-hand side vanishes, measurable). ``None`` (default): 1e-6 in float64, 1e-4 in
+        lower precision (roundoff bounds the residual at about 1e-11 and 1e-5). A step that
+        does not get there is a failure, ``NEWTON_FAILED``; ``StepStats`` reports the
+        corrections and the residual.
 
     Raises ``ValueError`` naming the field for a value outside these.
     """
@@ -96,7 +100,7 @@ class SolverConfig:
     damping_curvature: bool = False
     implicit_drag: bool = True
     newton_iterations: int = 0
-    newton_tol: float = 1e-6
+    newton_tol: float | None = None
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -131,8 +135,8 @@ class SolverConfig:
                 or self.newton_iterations < 0):
             raise ValueError("SolverConfig.newton_iterations must be a non-negative integer, "
                              f"got {self.newton_iterations!r}")
-        if not (0 < self.newton_tol < 1):
-            raise ValueError(f"SolverConfig.newton_tol must be in (0, 1), got {self.newton_tol!r}")
+        if self.newton_tol is not None and not (0 < self.newton_tol < 1):
+            raise ValueError(f"SolverConfig.newton_tol must be None or in (0, 1), got {self.newton_tol!r}")
 
 
 class StepStats(eqx.Module):
@@ -239,6 +243,23 @@ def _apply_system_jvp(offsets, product_fn, primals, tangents):
     return y, jax.jvp(product_fn, (args, u.T), (d_args, du.T))[1].T
 
 
+def _contact_args(model, smooth, x, v, b, a):
+    """The smooth colliders' arguments of :func:`clothjax.smooth_contact.contact_matrix` at ``(x, v)``."""
+    return (smooth, model.mesh.vertex_area.astype(x.dtype), model.contact_thickness.astype(x.dtype), x, v, b, a)
+
+
+def _assemble(model, params, terms, contact_args, b, a, jacobian):
+    """A = M − a D − b K in :mod:`clothjax.sparse` storage from the element factors ``terms``
+    (:func:`clothjax.forces.element_terms`) and, with smooth colliders, their PSD blocks on the
+    diagonal (``contact_args`` from :func:`_contact_args`, or ``None``)."""
+    m = vertex_masses(model.mesh, params).astype(terms.f.dtype)
+    diag = jnp.eye(3, dtype=m.dtype)[:, :, None] * m
+    if contact_args is not None:
+        diag = diag + jnp.moveaxis(contact_matrix(*contact_args), 0, -1)
+    return assemble(model.structure, diag, triangle_blocks(terms.tri, params, b, a, jacobian=jacobian),
+                    bend_blocks(terms.bend, params, b, a, jacobian=jacobian), model.tri_layout, model.bend_layout)
+
+
 def _step_residual(dv, args):
     """The implicit scheme's residual R(Δv) = M(Δv − m) − γ f(x_s, v_s) ``(3, n)`` (N·s) for
     ``dv (3, n)``, every force (smooth contact's too) at the scheme's point (x_s, v_s)
@@ -254,28 +275,49 @@ def _step_residual(dv, args):
     return (m[:, None] * (dv.T - lin.m_term) - lin.gamma * f).T
 
 
-def _converged_step(model, params, state, lin, h, blocks, rhs, shift, S, z, guess, coarse, filtered_at, cfg):
-    """The linearised step's Δv (MPCG from ``guess``) converged by Newton corrections with the
-    same filtered matrix (:func:`clothjax.newton.newton_solve`); returns ``(Δv (n, 3), CGInfo
-    over all the step's solves, NewtonInfo, the residual's args)``. Only the converged Δv is
-    differentiated (implicitly), so everything before it enters as a constant."""
+def _converged_step(model, params, state, lin, h, a, b, f, S, z, guess, coarse, filtered_at, cfg):
+    """The implicit step's Δv by Newton corrections from the filtered ``guess``
+    (:func:`clothjax.newton.newton_solve`), with A assembled at the scheme's evaluation point of
+    that guess (:func:`clothjax.integrators.stage`); returns ``(Δv (n, 3), CGInfo over the
+    corrections, NewtonInfo, the residual's args)``. ``f``: the force at the step's start, whose
+    impulse scales the tolerance. Only the converged Δv is differentiated (implicitly), so the
+    matrix and the start are constants."""
     sg = lax.stop_gradient
-    system = filtered_system(model.structure, sg(blocks), S, coarse=coarse, filtered_at=filtered_at,
-                             method=cfg.method)
-    b = sg(rhs).T if shift is None else sg(rhs).T - system.apply(sg(shift).T)
-    z_rows = sg(z).T
-    r = system.filter(b - system.apply(z_rows))
-    y, lin_info = system.solve(r, tol=cfg.cg_tol, max_iter=cfg.cg_max_iter, guess=sg(guess).T - z_rows)
-    m = vertex_masses(model.mesh, params).astype(rhs.dtype)
-    gravity_impulse = system.filter(sg(lin.gamma * m[:, None] * model.gravity.astype(rhs.dtype)).T)
-    ref = jnp.maximum(system.norm2(r), system.norm2(gravity_impulse))
-    args = (model, params, state.x, state.v, lin, h)
-    dv, newton = newton_solve(_step_residual, system, z_rows + y, z.T, args, ref, tol=cfg.newton_tol,
+    x, v = state.x, state.v
+    dv0 = sg(z + jnp.einsum("nab,nb->na", S, guess))
+    x_s, v_s = (sg(t) for t in stage(lin, x, v, dv0, h))
+    p, a, b = sg(params), sg(a), sg(b)
+    # The matrix sets only the rate here, so it takes all it can of J: the damping curvature and
+    # the drag's velocity Jacobian whatever the configuration's choice for the linearised step.
+    terms = element_terms(model, p, x_s, v_s, bend_hessian=cfg.jacobian == "exact", damping_curvature=True,
+                          implicit_drag=True)
+    smooth = smooth_colliders(model.colliders)
+    contact_args = _contact_args(model, smooth, x_s, v_s, b, a) if smooth else None
+    blocks = _assemble(model, p, terms, contact_args, b, a, cfg.jacobian)
+    system = filtered_system(model.structure, blocks, S, coarse=coarse, filtered_at=filtered_at, method=cfg.method)
+    m = vertex_masses(model.mesh, p).astype(x.dtype)
+    impulse = system.filter(sg(m[:, None] * lin.m_term + lin.gamma * f).T)
+    gravity_impulse = system.filter(sg(lin.gamma * m[:, None] * model.gravity.astype(x.dtype)).T)
+    ref = jnp.maximum(system.norm2(impulse), system.norm2(gravity_impulse))
+    import os
+    from . import newton as _nw
+    if os.environ.get("FULL_NEWTON"):
+        def rebuild(dv_rows):
+            xs, vs = (sg(t) for t in stage(lin, x, v, sg(dv_rows).T, h))
+            t2 = element_terms(model, p, xs, vs, bend_hessian=cfg.jacobian == "exact", damping_curvature=True, implicit_drag=True)
+            ca = _contact_args(model, smooth, xs, vs, b, a) if smooth else None
+            return filtered_system(model.structure, _assemble(model, p, t2, ca, b, a, cfg.jacobian), S, coarse=coarse, filtered_at=filtered_at, method=cfg.method)
+        _nw._REBUILD[0] = rebuild
+    else:
+        _nw._REBUILD[0] = None
+    tol = cfg.newton_tol
+    if tol is None:
+        tol = 1e-6 if jnp.finfo(x.dtype).bits >= 64 else 1e-4
+    args = (model, params, x, v, lin, h)
+    dv, newton = newton_solve(_step_residual, system, dv0.T, z.T, args, ref, tol=tol,
                               max_iter=cfg.newton_iterations, cg_tol=cfg.cg_tol, cg_max_iter=cfg.cg_max_iter,
                               derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol))
-    info = CGInfo(iterations=lin_info.iterations + newton.cg_iterations,
-                  residual=jnp.maximum(lin_info.residual, newton.cg_residual),
-                  converged=lin_info.converged & newton.cg_converged)
+    info = CGInfo(iterations=newton.cg_iterations, residual=newton.cg_residual, converged=newton.cg_converged)
     return dv.T, info, newton, args
 
 
@@ -304,18 +346,14 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
     a, b = lin.alpha * h, lin.beta * h * h
     TL, BL = model.tri_layout, model.bend_layout
     hard, smooth = hard_colliders(model.colliders), smooth_colliders(model.colliders)
-    diag = jnp.eye(3, dtype=x.dtype)[:, :, None] * m
     f, f_damp = terms.f, terms.f_damp
+    contact_args = None
     if smooth:
         # Smooth contact (clothjax.smooth_contact): a force, and PSD blocks on A's diagonal.
-        contact_args = (smooth, mesh.vertex_area.astype(x.dtype), model.contact_thickness.astype(x.dtype),
-                        x, v, b, a)
+        contact_args = _contact_args(model, smooth, x, v, b, a)
         contact = contact_terms(*contact_args[:5])
         f, f_damp = f + contact.f, f_damp + contact.f_damp
-        diag = diag + jnp.moveaxis(contact_matrix(*contact_args), 0, -1)
-    blocks = assemble(st, diag,
-                      triangle_blocks(terms.tri, params, b, a, jacobian=jac),
-                      bend_blocks(terms.bend, params, b, a, jacobian=jac), TL, BL)
+    blocks = _assemble(model, params, terms, contact_args, b, a, jac)
     # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
     # from it instead of differentiating the block assembly.
     if jac == "projected":
@@ -350,8 +388,8 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
                                                      control.vertices.astype(model.constrained.dtype)])
     newton = None
     if cfg.newton_iterations:
-        dv, info, newton, residual_args = _converged_step(model, params, state, lin, h, blocks, rhs, shift,
-                                                          S, z, guess, coarse, filtered_at, cfg)
+        dv, info, newton, residual_args = _converged_step(model, params, state, lin, h, a, b, f, S, z, guess,
+                                                          coarse, filtered_at, cfg)
         carry = [] if derivative_carry is None else [derivative_carry]
     else:
         dv, info, *carry = filtered_solve(
