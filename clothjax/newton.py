@@ -7,22 +7,24 @@ itself asks for the root Δv* of its nonlinear residual (momentum, N·s)
 
 (the force at the step's end for backward Euler and BDF2, at its midpoint for the midpoint
 rule), whose Jacobian J = ∂R/∂Δv = M − βh² ∂f/∂x − αh ∂f/∂v is the step's matrix A taken at
-the evaluation point with every term of ∂f. :func:`newton_solve` starts from the linearised
-step's solution Δv₀ and applies simplified Newton corrections (Hairer & Wanner, *Solving ODEs
-II*, §IV.8: the matrix of the step's start)
+the evaluation point with every term of ∂f. :func:`newton_solve` starts from the step's
+guess Δv₀ and applies Newton corrections with the step's own kind of matrix, re-assembled at
+each iterate (Hairer & Wanner, *Solving ODEs II*, §IV.8)
 
-    Â δ = −S R(Δvₖ),   Δvₖ₊₁ = Δvₖ + δ,     (I − S) δ = 0,
+    Âₖ δ = −S R(Δvₖ),   Δvₖ₊₁ = Δvₖ + δ,     (I − S) δ = 0,
 
-with the step's own filtered matrix Â (:class:`clothjax.mpcg.FilteredSystem`, exact or
-projected Jacobian, assembled once), each by MPCG to ``cg_tol``: an inexact Newton iteration.
-R is exact, so its fixed point is the exact implicit step whatever the matrix; the matrix
-sets only the rate, the spectral radius of I − Â⁻¹Ĵ (Ĵ = S J S + I − S at the solution) plus
-about ``cg_tol``, and with the projected Jacobian every correction is an SPD solve. The rate is
-good (0.01–0.2 per correction) when βh² times what Â leaves out of Ĵ (the curvature terms the
-projection drops, and the change of ∂f over the step) is small against A; it degrades as h²
-grows, and the iteration diverges where Ĵ is indefinite (strongly compressed stiff cloth, where
-the exact linear solve breaks down too). The iteration stops when ‖S R‖ ≤ tol·√ref in the
-preconditioner's norm (the norm of MPCG's tolerance), ``ref`` given by the caller, or after
+Âₖ the filtered matrix (:class:`clothjax.mpcg.FilteredSystem`) of A at the scheme's point of
+Δvₖ, with the exact or the projected Jacobian (and the damping curvature and drag's velocity
+Jacobian whatever the linearised step takes), each solved by MPCG to ``cg_tol``: an inexact,
+quasi-Newton iteration. R is exact, so its fixed point is the exact implicit step whatever the
+matrix; the matrix sets only the rate, the spectral radius of I − Â⁻¹Ĵ (Ĵ = S J S + I − S at
+the solution) plus about ``cg_tol``, and with the projected Jacobian every correction is an
+SPD solve. The rate is good when βh² times what Â leaves out of Ĵ (the curvature terms the
+projection drops) is small against A; it degrades as h² grows, and the iteration diverges
+where Ĵ is far from Â or indefinite (strongly compressed stiff cloth, where the exact linear
+solve breaks down too). The iteration stops when ‖S R‖ ≤ tol·√ref in the first matrix's
+preconditioner norm (the norm of MPCG's tolerance), √ref the largest of the caller's scales in
+that norm, or after
 ``max_iter`` corrections, or at a non-finite residual; :class:`NewtonInfo` says which. R is a
 difference of nearly cancelling momenta, so ``tol`` has a floor of roundoff: about 1e-11 in
 float64, 1e-5 in float32 (more for stiff cloth at small steps).
@@ -35,7 +37,7 @@ of the iterations: from S R(Δv*(θ), θ) = 0 and (I − S) Δv* = z(θ),
 J is not symmetric (the damping forces' and drag's dependence on x) and need not be
 definite, so MPCG cannot solve this alone; it is solved by the same preconditioned iteration
 as the forward corrections, y ← y + Â⁻¹ (r − Ĵ y) (Richardson's iteration with the SPD Â
-as preconditioner, MPCG at ``cg_tol`` inside, in the working precision), which converges at
+at the solution as preconditioner, MPCG at ``cg_tol`` inside, in the working precision), which converges at
 the forward iteration's rate. Reverse mode solves Ĵᵀ λ = ȳ by the same iteration (Â is
 symmetric, and Â⁻¹Ĵᵀ has Â⁻¹Ĵ's spectrum) as the transpose of ``lax.custom_linear_solve``.
 J's products are the linearisation of R, so they use the forces' own derivative rules
@@ -50,6 +52,7 @@ Vectors are ``(3, n_vert)`` component rows, as in :mod:`clothjax.mpcg`.
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
@@ -63,14 +66,13 @@ from . import vec3
 from .custom_transpose import is_symbolic_zero as _is_zero, partial_jvp
 from .mpcg import SOLUTION_NAME, FilteredSystem
 
-_REBUILD = [None]
 MAX_DERIVATIVE_ITERATIONS = 50
 """Iterations of a tangent or cotangent solve before its derivative is NaN."""
 
 
 class NewtonInfo(NamedTuple):
     """What :func:`newton_solve` did: Newton corrections applied, the final relative residual
-    ‖S R‖/ref (preconditioner's norm), whether it met ``tol``; the CG iterations of the
+    ‖S R‖/√ref (preconditioner's norm), whether it met ``tol``; the CG iterations of the
     corrections (summed), their largest final relative CG residual (0 with no correction),
     whether all of them converged."""
 
@@ -88,53 +90,54 @@ def _relative(d, ref):
     return jnp.where(ref > 0, jnp.sqrt(d / safe), jnp.where(d == 0, 0.0, jnp.inf))
 
 
-def newton_solve(residual_fn, system: FilteredSystem, dv0, z, args, ref, *, tol: float, max_iter: int,
+def newton_solve(residual, matrix, dv0, z, args, consts, scales, *, tol: float, max_iter: int,
                  cg_tol: float, cg_max_iter: int, derivative_tol: float):
-    """Converge ``dv0 (3, n)`` to the root of ``S residual_fn(Δv, args)``; returns ``(Δv*, NewtonInfo)``.
+    """Converge ``dv0 (3, n)`` to the root of S R(Δv); returns ``(Δv*, NewtonInfo)``.
 
     Args:
-        residual_fn: ``(Δv (3, n), args) -> R (3, n)``, the unfiltered residual, smooth in both
-            (hashable: it is static).
-        system: the step's filtered matrix and preconditioner (a constant of differentiation).
+        residual: ``(Δv (3, n), args, consts) -> R (3, n)``, the unfiltered residual, smooth in
+            Δv and ``args`` (static, hashable).
+        matrix: ``(Δv, args, consts) -> FilteredSystem``: Â at Δv (static, hashable).
         dv0: the starting point, with (I − S) dv0 = z (a constant of differentiation).
         z: ``(3, n)`` the prescribed changes in the constrained directions; its tangent is dΔv's
             there.
         args: pytree of R's differentiable inputs (parameters, state, coefficients, the model).
-        ref: the scale of ‖S R‖² in the preconditioner's norm that ``tol`` is relative to.
+        consts: pytree of constants of differentiation (the filters, the coarse space, …).
+        scales: unfiltered ``(3, n)`` vectors (N·s); the largest of their filtered norms is the
+            reference ``√ref`` that ``tol`` is relative to (a constant of differentiation).
         tol, max_iter: the stopping test ‖S R‖ ≤ tol·√ref and the cap on corrections.
         cg_tol, cg_max_iter: each MPCG solve's tolerance and iteration cap.
         derivative_tol: relative tolerance of the tangent and cotangent solves.
     """
     options = (float(tol), int(max_iter), float(cg_tol), int(cg_max_iter), float(derivative_tol))
-    return _newton(residual_fn, options, system, lax.stop_gradient(dv0), z, args, lax.stop_gradient(ref))
+    sg = lax.stop_gradient
+    return _newton(residual, matrix, options, sg(dv0), z, args, sg(consts), sg(scales))
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _newton(residual_fn, options, system, dv0, z, args, ref):
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _newton(residual, matrix, options, dv0, z, args, consts, scales):
     tol, max_iter, cg_tol, cg_max_iter, _ = options
+    # Every residual is measured in the first matrix's preconditioner norm: one fixed norm.
+    system0 = matrix(dv0, args, consts)
+    ref = functools.reduce(jnp.maximum, [system0.norm2(system0.filter(s)) for s in scales])
     target = tol**2 * ref
 
-    def filtered_residual(dv):
-        r = system.filter(residual_fn(dv, args))
-        return r, system.norm2(r)
-
     def cond(c):
-        _, _, d, k, *_ = c
+        _, _, d, _, k, *_ = c
         return (k < max_iter) & (d > target) & jnp.isfinite(d)
 
     def body(c):
-        dv, r, _, k, cg_it, cg_res, cg_ok = c
-        sys_k = system if _REBUILD[0] is None else _REBUILD[0](dv)
-        delta, info = sys_k.solve(-r, tol=cg_tol, max_iter=cg_max_iter)
+        dv, r, _, system, k, cg_it, cg_res, cg_ok = c
+        delta, info = system.solve(-r, tol=cg_tol, max_iter=cg_max_iter)
         dv = dv + delta
-        r, d = filtered_residual(dv)
-        return (dv, r, d, k + 1, cg_it + info.iterations, jnp.maximum(cg_res, info.residual),
-                cg_ok & info.converged)
+        r = system0.filter(residual(dv, args, consts))
+        return (dv, r, system0.norm2(r), matrix(dv, args, consts), k + 1, cg_it + info.iterations,
+                jnp.maximum(cg_res, info.residual), cg_ok & info.converged)
 
-    r0, d0 = filtered_residual(dv0)
+    r0 = system0.filter(residual(dv0, args, consts))
     zero = jnp.zeros((), jnp.int32)
-    dv, _, d, k, cg_it, cg_res, cg_ok = lax.while_loop(
-        cond, body, (dv0, r0, d0, zero, zero, jnp.zeros((), d0.dtype), jnp.ones((), bool)))
+    dv, _, d, _, k, cg_it, cg_res, cg_ok = lax.while_loop(
+        cond, body, (dv0, r0, system0.norm2(r0), system0, zero, zero, jnp.zeros((), r0.dtype), jnp.ones((), bool)))
     rel = _relative(d, ref)
     return dv, NewtonInfo(iterations=k, residual=rel, converged=rel <= tol, cg_iterations=cg_it,
                           cg_residual=cg_res, cg_converged=cg_ok)
@@ -166,10 +169,10 @@ def _richardson(system: FilteredSystem, op, b, *, tol, cg_tol, cg_max_iter):
 
 
 @partial(_newton.defjvp, symbolic_zeros=True)
-def _newton_jvp(residual_fn, options, primals, tangents):
-    system, dv0, z, args, ref = primals
-    _, _, dz, d_args, _ = tangents
-    dv, info = _newton(residual_fn, options, *primals)
+def _newton_jvp(residual, matrix, options, primals, tangents):
+    dv0, z, args, consts, scales = primals
+    _, dz, d_args, _, _ = tangents
+    dv, info = _newton(residual, matrix, options, *primals)
     # Named so that a rematerialising caller can keep Δv* instead of iterating again.
     dv = checkpoint_name(dv, SOLUTION_NAME)
     _, _, cg_tol, cg_max_iter, derivative_tol = options
@@ -177,10 +180,11 @@ def _newton_jvp(residual_fn, options, primals, tangents):
     zero_info = NewtonInfo(*(jnp.zeros_like(a) if jnp.issubdtype(a.dtype, jnp.inexact)
                              else np.zeros(a.shape, jax.dtypes.float0) for a in info))
     # ∂R/∂Δv·dz + ∂R/∂θ·dθ in one tangent of R.
-    dR = partial_jvp(residual_fn, (dv, args), (dz, d_args))
+    dR = partial_jvp(lambda d, a: residual(d, a, consts), (dv, args), (dz, d_args))
     if dR is None:
         return (dv, info), (jnp.zeros_like(dv), zero_info)
-    _, jac = jax.linearize(lambda d: residual_fn(d, args), dv)
+    _, jac = jax.linearize(lambda d: residual(d, args, consts), dv)
+    system = matrix(dv, args, consts)   # Â at the solution: the iteration's preconditioner
 
     def op(y):
         # Ĵ y = S J S y + (I − S) y.

@@ -248,22 +248,23 @@ def _contact_args(model, smooth, x, v, b, a):
     return (smooth, model.mesh.vertex_area.astype(x.dtype), model.contact_thickness.astype(x.dtype), x, v, b, a)
 
 
-def _assemble(model, params, terms, contact_args, b, a, jacobian):
-    """A = M − a D − b K in :mod:`clothjax.sparse` storage from the element factors ``terms``
-    (:func:`clothjax.forces.element_terms`) and, with smooth colliders, their PSD blocks on the
-    diagonal (``contact_args`` from :func:`_contact_args`, or ``None``)."""
-    m = vertex_masses(model.mesh, params).astype(terms.f.dtype)
+def _assemble(model, params, m, tri, bend, contact_args, b, a, jacobian):
+    """A = M − a D − b K in :mod:`clothjax.sparse` storage from the vertex masses ``m (n,)``, the
+    element factors ``tri``, ``bend`` (:func:`clothjax.forces.element_terms`) and, with smooth
+    colliders, their PSD blocks on the diagonal (``contact_args`` from :func:`_contact_args`, or
+    ``None``)."""
     diag = jnp.eye(3, dtype=m.dtype)[:, :, None] * m
     if contact_args is not None:
         diag = diag + jnp.moveaxis(contact_matrix(*contact_args), 0, -1)
-    return assemble(model.structure, diag, triangle_blocks(terms.tri, params, b, a, jacobian=jacobian),
-                    bend_blocks(terms.bend, params, b, a, jacobian=jacobian), model.tri_layout, model.bend_layout)
+    return assemble(model.structure, diag, triangle_blocks(tri, params, b, a, jacobian=jacobian),
+                    bend_blocks(bend, params, b, a, jacobian=jacobian), model.tri_layout, model.bend_layout)
 
 
-def _step_residual(dv, args):
+def _newton_residual(cfg, dv, args, consts):
     """The implicit scheme's residual R(Δv) = M(Δv − m) − γ f(x_s, v_s) ``(3, n)`` (N·s) for
     ``dv (3, n)``, every force (smooth contact's too) at the scheme's point (x_s, v_s)
-    (:func:`clothjax.integrators.stage`); ``args = (model, params, x, v, Linearised, h)``."""
+    (:func:`clothjax.integrators.stage`); ``args = (model, params, x, v, Linearised, h)``,
+    ``consts`` as :func:`_newton_matrix`'s."""
     model, params, x, v, lin, h = args
     x_s, v_s = stage(lin, x, v, dv.T, h)
     f = element_terms(model, params, x_s, v_s, bend_hessian=False).f
@@ -275,50 +276,82 @@ def _step_residual(dv, args):
     return (m[:, None] * (dv.T - lin.m_term) - lin.gamma * f).T
 
 
-def _converged_step(model, params, state, lin, h, a, b, f, S, z, guess, coarse, filtered_at, cfg):
-    """The implicit step's Δv by Newton corrections from the filtered ``guess``
-    (:func:`clothjax.newton.newton_solve`), with A assembled at the scheme's evaluation point of
-    that guess (:func:`clothjax.integrators.stage`); returns ``(Δv (n, 3), CGInfo over the
-    corrections, NewtonInfo, the residual's args)``. ``f``: the force at the step's start, whose
-    impulse scales the tolerance. Only the converged Δv is differentiated (implicitly), so the
-    matrix and the start are constants."""
-    sg = lax.stop_gradient
-    x, v = state.x, state.v
-    dv0 = sg(z + jnp.einsum("nab,nb->na", S, guess))
-    x_s, v_s = (sg(t) for t in stage(lin, x, v, dv0, h))
-    p, a, b = sg(params), sg(a), sg(b)
-    # The matrix sets only the rate here, so it takes all it can of J: the damping curvature and
-    # the drag's velocity Jacobian whatever the configuration's choice for the linearised step.
-    terms = element_terms(model, p, x_s, v_s, bend_hessian=cfg.jacobian == "exact", damping_curvature=True,
+def _newton_matrix(cfg, dv, args, consts):
+    """The filtered matrix Â (:class:`clothjax.mpcg.FilteredSystem`) of A = M − a D − b K at the
+    scheme's point of ``dv (3, n)``, with ``cfg.jacobian``; ``args`` as
+    :func:`_newton_residual`'s, ``consts = (S (n, 3, 3), coarse space or None, filtered_at or
+    None, a, b)``. It carries the damping curvature and the drag's velocity Jacobian whatever
+    ``cfg`` says: it sets only the iteration's rate, so it takes all it can of ∂R/∂Δv."""
+    model, params, x, v, lin, h = jax.tree_util.tree_map(lax.stop_gradient, args)
+    S, coarse, filtered_at, a, b = consts
+    x_s, v_s = stage(lin, x, v, lax.stop_gradient(dv).T, h)
+    terms = element_terms(model, params, x_s, v_s, bend_hessian=cfg.jacobian == "exact", damping_curvature=True,
                           implicit_drag=True)
     smooth = smooth_colliders(model.colliders)
     contact_args = _contact_args(model, smooth, x_s, v_s, b, a) if smooth else None
-    blocks = _assemble(model, p, terms, contact_args, b, a, cfg.jacobian)
-    system = filtered_system(model.structure, blocks, S, coarse=coarse, filtered_at=filtered_at, method=cfg.method)
-    m = vertex_masses(model.mesh, p).astype(x.dtype)
-    impulse = system.filter(sg(m[:, None] * lin.m_term + lin.gamma * f).T)
-    gravity_impulse = system.filter(sg(lin.gamma * m[:, None] * model.gravity.astype(x.dtype)).T)
-    ref = jnp.maximum(system.norm2(impulse), system.norm2(gravity_impulse))
-    import os
-    from . import newton as _nw
-    if os.environ.get("FULL_NEWTON"):
-        def rebuild(dv_rows):
-            xs, vs = (sg(t) for t in stage(lin, x, v, sg(dv_rows).T, h))
-            t2 = element_terms(model, p, xs, vs, bend_hessian=cfg.jacobian == "exact", damping_curvature=True, implicit_drag=True)
-            ca = _contact_args(model, smooth, xs, vs, b, a) if smooth else None
-            return filtered_system(model.structure, _assemble(model, p, t2, ca, b, a, cfg.jacobian), S, coarse=coarse, filtered_at=filtered_at, method=cfg.method)
-        _nw._REBUILD[0] = rebuild
-    else:
-        _nw._REBUILD[0] = None
+    m = vertex_masses(model.mesh, params).astype(x.dtype)
+    blocks = _assemble(model, params, m, terms.tri, terms.bend, contact_args, b, a, cfg.jacobian)
+    return filtered_system(model.structure, blocks, S, coarse=coarse, filtered_at=filtered_at, method=cfg.method)
+
+
+def _converged_step(model, params, state, lin, h, a, b, f, S, z, guess, coarse, filtered_at, cfg):
+    """The implicit step's Δv by Newton iterations from the filtered ``guess``, each with A at the
+    current iterate (:func:`clothjax.newton.newton_solve`); returns ``(Δv (n, 3), CGInfo over the
+    corrections, NewtonInfo, the residual R(Δv) (n, 3) with hard colliders or None)``. ``f``: the
+    force at the step's start, whose impulse (with the gravity impulse) scales the tolerance.
+    Only the converged Δv is differentiated (implicitly)."""
+    sg = lax.stop_gradient
+    x = state.x
+    dv0 = z + jnp.einsum("nab,nb->na", S, guess)
+    m = vertex_masses(model.mesh, params).astype(x.dtype)
+    scales = ((m[:, None] * lin.m_term + lin.gamma * f).T, (lin.gamma * m[:, None] * model.gravity.astype(x.dtype)).T)
     tol = cfg.newton_tol
     if tol is None:
         tol = 1e-6 if jnp.finfo(x.dtype).bits >= 64 else 1e-4
-    args = (model, params, x, v, lin, h)
-    dv, newton = newton_solve(_step_residual, system, dv0.T, z.T, args, ref, tol=tol,
+    args = (model, params, x, state.v, lin, h)
+    consts = (sg(S), coarse, filtered_at, sg(a), sg(b))
+    residual_fn, matrix = partial(_newton_residual, cfg), partial(_newton_matrix, cfg)
+    dv, newton = newton_solve(residual_fn, matrix, dv0.T, z.T, args, consts, scales, tol=tol,
                               max_iter=cfg.newton_iterations, cg_tol=cfg.cg_tol, cg_max_iter=cfg.cg_max_iter,
                               derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol))
     info = CGInfo(iterations=newton.cg_iterations, residual=newton.cg_residual, converged=newton.cg_converged)
-    return dv.T, info, newton, args
+    residual = residual_fn(dv, args, consts).T if hard_colliders(model.colliders) else None
+    return dv.T, info, newton, residual
+
+
+def _linear_system(model, params, terms, m, lin, x, v, a, b, f, f_damp, contact_args, cfg):
+    """The linearised step's system about the step's start (:mod:`clothjax.integrators`):
+    ``(blocks, product, rhs, shift)`` for :func:`clothjax.mpcg.filtered_solve`, A Δv = rhs − A·shift.
+    ``terms``: the forces and factors at ``(x, v)``; ``f``, ``f_damp`` with the smooth
+    contact's, whose arguments are ``contact_args`` (or ``None``); ``m (n,)`` the vertex masses."""
+    jac = cfg.jacobian
+    TL, BL = model.tri_layout, model.bend_layout
+    blocks = _assemble(model, params, m, terms.tri, terms.bend, contact_args, b, a, jac)
+    # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
+    # from it instead of differentiating the block assembly.
+    if jac == "projected":
+        # With its own derivative rule: reverse mode by a hand-written gradient (clothjax.forces_vjp).
+        product = (_projected_system_product, (model, m, params, b, a, x, terms.tri, terms.bend))
+    else:
+        product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
+    if contact_args is not None:
+        product = (partial(_with_contact, product[0]), (product[1], contact_args))
+    if cfg.integrator in U_IS_C_TIMES_V:
+        # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
+        # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one
+        # block product instead of the O(m)-per-element product (~10 % of a forward step).
+        # The solve takes the −A (w v) part as its shift (filtered_solve), so that its
+        # derivatives need one product of dA, for Δv + w v, not one for each.
+        w = lin.gamma * lin.c / b
+        rhs = m[:, None] * lin.m_term + lin.gamma * f + w * (m[:, None] * v - a * f_damp)
+        shift = w * v
+    else:
+        Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
+        if contact_args is not None:
+            Ku = Ku - contact_stiffness_product(*contact_args[:5], lin.u)
+        rhs = m[:, None] * lin.m_term + lin.gamma * (f + Ku)
+        shift = None
+    return blocks, product, rhs, shift
 
 
 def step(model: ClothModel, params, state: State, control: Control, dt, cfg: SolverConfig):
@@ -333,7 +366,7 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
     ``None``) from step to step, so that a rollout's cotangent solves start from the later
     steps' solutions (see ``SolverConfig.derivative_warm_start``); returns
     ``(new_state, StepStats, next_carry)``."""
-    mesh, st = model.mesh, model.structure
+    mesh = model.mesh
     x, v = state.x, state.v
     h = jnp.asarray(dt, x.dtype)
     jac = cfg.jacobian
@@ -344,7 +377,7 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
 
     # A = M − α h D − β h² K  (B&W eq. 16 and its BDF2/midpoint variants).
     a, b = lin.alpha * h, lin.beta * h * h
-    TL, BL = model.tri_layout, model.bend_layout
+    TL = model.tri_layout
     hard, smooth = hard_colliders(model.colliders), smooth_colliders(model.colliders)
     f, f_damp = terms.f, terms.f_damp
     contact_args = None
@@ -353,31 +386,9 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
         contact_args = _contact_args(model, smooth, x, v, b, a)
         contact = contact_terms(*contact_args[:5])
         f, f_damp = f + contact.f, f_damp + contact.f_damp
-    blocks = _assemble(model, params, terms, contact_args, b, a, jac)
-    # The same A, matrix-free in differentiable arguments: derivatives of the solve take dA·Δv
-    # from it instead of differentiating the block assembly.
-    if jac == "projected":
-        # With its own derivative rule: reverse mode by a hand-written gradient (clothjax.forces_vjp).
-        product = (_projected_system_product, (model, m, params, b, a, x, terms.tri, terms.bend))
-    else:
-        product = (partial(_system_product, jac), ((TL, BL), m, terms.tri, terms.bend, params, b, a))
-    if smooth:
-        product = (partial(_with_contact, product[0]), (product[1], contact_args))
-    if cfg.integrator in U_IS_C_TIMES_V:
-        # u = c v. From A = M − a D − b K and D v = f_damp (every damping and drag force is
-        # linear in v with exactly the solve's D): K u = c (M v − a f_damp − A v)/b, one
-        # block product instead of the O(m)-per-element product (~10 % of a forward step).
-        # The solve takes the −A (w v) part as its shift (filtered_solve), so that its
-        # derivatives need one product of dA, for Δv + w v, not one for each.
-        w = lin.gamma * lin.c / b
-        rhs = m[:, None] * lin.m_term + lin.gamma * f + w * (m[:, None] * v - a * f_damp)
-        shift = w * v
-    else:
-        Ku = -stiffness_product(model, terms, params, lin.u, jacobian=jac)
-        if smooth:
-            Ku = Ku - contact_stiffness_product(*contact_args[:5], lin.u)
-        rhs = m[:, None] * lin.m_term + lin.gamma * (f + Ku)
-        shift = None
+    if not cfg.newton_iterations:
+        blocks, product, rhs, shift = _linear_system(model, params, terms, m, lin, x, v, a, b, f, f_damp,
+                                                     contact_args, cfg)
 
     S, z, in_contact, normal, mu = _constraints(model, control, state, lin, h)
     guess = state.dv + cfg.guess_extrapolation * (state.dv - state.dv_prev)
@@ -388,28 +399,28 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
                                                      control.vertices.astype(model.constrained.dtype)])
     newton = None
     if cfg.newton_iterations:
-        dv, info, newton, residual_args = _converged_step(model, params, state, lin, h, a, b, f, S, z, guess,
-                                                          coarse, filtered_at, cfg)
-        carry = [] if derivative_carry is None else [derivative_carry]
+        dv, info, newton, residual = _converged_step(model, params, state, lin, h, a, b, f, S, z, guess, coarse,
+                                                     filtered_at, cfg)
+        carry = derivative_carry
     else:
         dv, info, *carry = filtered_solve(
-            st, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
+            model.structure, blocks, rhs, S, z, guess, tol=cfg.cg_tol,
             derivative_tol=min(cfg.cg_tol, cfg.derivative_cg_tol), max_iter=cfg.cg_max_iter,
             method=cfg.method, product=product, coarse=coarse, filtered_at=filtered_at,
             derivative_carry=derivative_carry, derivative_precision=cfg.derivative_precision,
             shift=shift)
+        carry = carry[0] if carry else None
     v_new = v + dv
     impulse = jnp.zeros_like(m)
     if hard:
-        # Constraint impulse = residual of the unfiltered system (B&W §5.3), N·s: A(Δv + s) − rhs,
-        # the full right-hand side being rhs − A·shift; of the nonlinear one, R(Δv), when the
-        # step is converged.
+        # Constraint impulse = the step's residual in the constrained directions (B&W §5.3), N·s:
+        # of the unfiltered linear system, A(Δv + s) − rhs (the full right-hand side being
+        # rhs − A·shift), or of the nonlinear one, R(Δv), when the step is converged.
         if newton is None:
             u = dv if shift is None else dv + shift
-            Au = _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1], u.T).T
-            residual = Au - rhs
-        else:
-            residual = _step_residual(dv.T, residual_args).T
+            st = model.structure
+            residual = _apply_system(st.offsets, product[0], st.cols, lax.stop_gradient(blocks), product[1],
+                                     u.T).T - rhs
         J_n = jnp.where(in_contact, jnp.sum(residual * normal, axis=1), 0.0)
         vn = jnp.sum(v_new * normal, axis=1, keepdims=True)
         vt = v_new - vn * normal
@@ -440,4 +451,4 @@ def step_carrying(model: ClothModel, params, state: State, control: Control, dt,
     new_state = State(x=x_new, v=v_new, t=state.t + h, x_prev=x, v_prev=v,
                       has_prev=jnp.asarray(True), contact_impulse=impulse, dv=dv,
                       dv_prev=state.dv)
-    return new_state, stats, carry[0] if carry else None
+    return new_state, stats, carry

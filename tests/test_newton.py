@@ -61,19 +61,29 @@ def test_solver_config_checks_the_newton_fields():
             cj.SolverConfig(newton_tol=bad)
 
 
-def test_default_and_unneeded_newton_reproduce_the_linearised_step():
-    # newton_iterations=0 (the default) is the linearised step: no correction reported. With
-    # one correction allowed but a tolerance the linearised step already meets, the Newton
-    # path takes none and gives the same trajectory (its own linear solve is filtered_solve's).
-    steps = 50
-    lin = _run(_solver("midpoint"), 5e-3, steps)
-    s = _stats(lin, steps)
-    assert np.all(s.newton_iterations == 0) and np.all(np.isnan(s.newton_residual)) and np.all(s.newton_converged)
-    loose = _run(_solver("midpoint", 1, newton_tol=0.5), 5e-3, steps)
-    s = _stats(loose, steps)
-    assert np.all(s.newton_iterations == 0) and np.all(s.newton_converged) and np.all(s.newton_residual < 0.5)
-    np.testing.assert_allclose(np.asarray(loose.x[:steps]), np.asarray(lin.x[:steps]), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(np.asarray(loose.v[:steps]), np.asarray(lin.v[:steps]), rtol=0, atol=1e-13)
+def test_default_is_the_linearised_step():
+    # newton_iterations=0 (the default) is the linearised midpoint step, (M − (h²/4) K) Δv =
+    # h (f₀ + K (h/2) v) on the free vertices (undamped, no drag: D = 0), and reports no Newton
+    # correction. At the rest shape, moving, every condition is 0, so the projected K is the
+    # exact one, here ∂f/∂x by autodiff.
+    rest = np.asarray(SWING.mesh.x_rest)
+    v0 = 0.3 * np.random.default_rng(0).standard_normal(rest.shape)
+    v0[12] = 0.0
+    h = 0.01
+    out = cj.simulate(SWING, jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), SOFT),
+                      cj.initial_state(SWING, v=v0), dt=h, n_frames=N_MAX, active_frames=1, solver=_solver("midpoint"))
+    s = _stats(out, 1)
+    assert s.newton_iterations[0] == 0 and np.isnan(s.newton_residual[0]) and s.newton_converged[0]
+    force = jax.jit(lambda x: cj.element_terms(SWING, SOFT, x.reshape(-1, 3), jnp.asarray(v0)).f.reshape(-1))
+    K = np.asarray(jax.jit(jax.jacfwd(force))(jnp.asarray(rest).reshape(-1)))
+    M = np.repeat(np.asarray(cj.vertex_masses(SWING.mesh, SOFT)), 3)
+    free = np.ones(3 * SWING.n_vertices, bool)
+    free[36:39] = False
+    A = np.diag(M) - 0.25 * h * h * K
+    rhs = h * (np.asarray(force(jnp.asarray(rest).reshape(-1))) + 0.5 * h * K @ v0.reshape(-1))
+    dv = np.zeros(3 * SWING.n_vertices)
+    dv[free] = np.linalg.solve(A[np.ix_(free, free)], rhs[free])
+    np.testing.assert_allclose(np.asarray(out.v[0]).reshape(-1), v0.reshape(-1) + dv, rtol=0, atol=1e-12)
 
 
 T_ORDER = 0.2
