@@ -46,11 +46,18 @@ def _swing_solver(cj, integrator, jacobian, newton):
                            newton_iterations=30 if newton else 0, newton_tol=1e-10 if newton else None)
 
 
-def orders(cj):
+# Every swing rollout has this many frames, the active ones traced: one compilation per solver.
+N_SWING = 1024
+
+
+def _swing_run(cj, solver, dt, steps):
     model, params, s0 = _swing(cj)
-    T, steps, n_ref = 0.2, (16, 32, 64, 128), 1024
-    ref = np.asarray(cj.simulate(model, params, s0, dt=T / n_ref, n_frames=n_ref,
-                                 solver=_swing_solver(cj, "midpoint", "projected", True)).final_state.x)
+    return cj.simulate(model, params, s0, dt=dt, n_frames=N_SWING, active_frames=steps, solver=solver, throw=False)
+
+
+def orders(cj):
+    T, steps, n_ref = 0.2, (16, 32, 64, 128), N_SWING
+    ref = np.asarray(_swing_run(cj, _swing_solver(cj, "midpoint", "projected", True), T / n_ref, n_ref).final_state.x)
     rows = []
     for jacobian in ("projected", "exact"):
         for integrator in INTEGRATORS:
@@ -58,8 +65,7 @@ def orders(cj):
                 solver = _swing_solver(cj, integrator, jacobian, newton)
                 errs, corrections, results = [], [], []
                 for n in steps:
-                    out = cj.simulate(model, params, s0, dt=T / n, n_frames=max(steps), active_frames=n,
-                                      solver=solver, throw=False)
+                    out = _swing_run(cj, solver, T / n, n)
                     errs.append(float(np.max(np.abs(np.asarray(out.final_state.x) - ref))))
                     corrections.append(float(np.mean(np.asarray(out.stats.newton_iterations)[:n])))
                     results.append(int(out.result))
@@ -72,17 +78,17 @@ def orders(cj):
 
 
 def energy(cj):
-    model, params, s0 = _swing(cj)
     steps, dt = 200, 5e-3
     rows = []
     for jacobian in ("projected", "exact"):
         for newton in (False, True):
-            out = cj.simulate(model, params, s0, dt=dt, n_frames=steps, throw=False,
-                              solver=_swing_solver(cj, "midpoint", jacobian, newton))
-            e = np.asarray(out.stats.e_total)
+            out = _swing_run(cj, _swing_solver(cj, "midpoint", jacobian, newton), dt, steps)
+            e = np.asarray(out.stats.e_total)[:steps]
             rows.append({"jacobian": jacobian, "newton": newton, "result": int(out.result),
                          "max_energy_drift_J": float(np.max(np.abs(e - e[0]))),
-                         "max_kinetic_J": float(np.max(np.asarray(out.stats.e_kinetic)))})
+                         "max_kinetic_J": float(np.max(np.asarray(out.stats.e_kinetic)[:steps])),
+                         "newton_corrections_per_step":
+                             float(np.mean(np.asarray(out.stats.newton_iterations)[:steps]))})
     return {"dt_s": dt, "steps": steps, "rows": rows}
 
 

@@ -117,13 +117,14 @@ def _largest_divisor_at_most(n: int, k: int) -> int:
 
 def _rollout(model, params, state0, control, dt, *, n_frames, substeps, cfg, checkpoint_every,
              checkpoint_solutions=True, active_frames=None):
-    # Each step is rematerialised in reverse mode, except its solution Δv (MPCG's or Newton's)
-    # and its accepted flag, which are saved: recomputing the step's residuals then costs
-    # element work, not another solve (without the flag, its recomputation re-ran the Newton
-    # iterations, whose statistics it depends on).
+    # Each step is rematerialised in reverse mode, except its solution Δv (MPCG's or Newton's),
+    # which is saved: recomputing the step's residuals then costs element work, not another
+    # solve. With Newton iterations its accepted flag is saved too (its recomputation would
+    # re-run the iterations, whose statistics it depends on).
+    saved = (SOLUTION_NAME, STEP_OK_NAME) if cfg.newton_iterations else (SOLUTION_NAME,)
     one_step = jax.checkpoint(
         lambda carry: _guarded_step(model, params, control, dt, cfg, carry),
-        policy=jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME, STEP_OK_NAME))
+        policy=jax.checkpoint_policies.save_only_these_names(*saved))
 
     def run_frame(carry):
         return jax.lax.scan(lambda c, __: one_step(c), carry, None, length=substeps)

@@ -67,14 +67,15 @@ class SolverConfig:
         numerical damping.
     implicit_drag: drag's velocity Jacobian in the solve (default ``True``); ``False``: drag is
         an explicit force, as in Freecloth (:mod:`clothjax.air_drag`).
-    newton_iterations: at most this many Newton corrections after the linearised solve, which
-        converge the step to the exact implicit scheme's (:mod:`clothjax.newton`), so that BDF2
-        and midpoint are second order and midpoint near-conservative with either ``jacobian``.
-        Each correction is one force evaluation and one MPCG solve with the step's matrix (the
-        projected one stays SPD); they converge linearly, faster at smaller steps, and not at
-        all where the exact Jacobian is indefinite (strongly compressed stiff cloth). The
-        converged step takes every force at its evaluation point, so ``damping_curvature``
-        and ``implicit_drag`` then change only how fast it converges. Derivatives are the
+    newton_iterations: at most this many Newton corrections per step, from the step's starting
+        guess, which converge it to the exact implicit scheme's root (:mod:`clothjax.newton`),
+        so that each integrator has its own order (BDF2 and midpoint second) and dissipation
+        (undamped midpoint near-conservative) with either ``jacobian``. Each correction is one
+        force evaluation, one assembly and one MPCG solve with the matrix at the current
+        iterate (the projected one stays SPD); they converge linearly, faster at smaller
+        steps, and not at all where the exact Jacobian is indefinite (strongly compressed stiff
+        cloth). The converged step takes every force at its evaluation point, so
+        ``damping_curvature`` and ``implicit_drag`` then change nothing. Derivatives are the
         exact implicit step's (implicit function theorem). Default 0: the linearised step.
     newton_tol: the corrections stop when the nonlinear residual, in the preconditioner's norm
         (as ``cg_tol``), is below ``newton_tol`` times the larger of the linearised system's

@@ -98,8 +98,9 @@ def _reference():
 
 @pytest.mark.parametrize("integrator, newton, order", [
     ("backward_euler", True, 1), ("bdf2", True, 2), ("midpoint", True, 2),
-    # Without Newton corrections the projected step is a W-method: first order for all three.
-    ("bdf2", False, 1), ("midpoint", False, 1)])
+    # Without Newton corrections the projected step is a W-method, first order (BDF2's too:
+    # benchmarks/newton_orders.py).
+    ("midpoint", False, 1)])
 def test_measured_order_with_the_projected_jacobian(integrator, newton, order):
     solver = _converged(integrator) if newton else _solver(integrator)
     errs = []
@@ -153,10 +154,18 @@ def _loss(log_theta):
     return jnp.sum(x * x)
 
 
+def _derivatives(log_theta):
+    # Forward mode (the tangents of the three constants) and reverse mode (the transpose of the
+    # same linearisation) in one compiled program.
+    _, tangent = jax.linearize(_loss, log_theta)
+    forward = jax.vmap(tangent)(jnp.eye(log_theta.shape[0], dtype=log_theta.dtype))
+    (reverse,) = jax.linear_transpose(tangent, log_theta)(jnp.ones((), log_theta.dtype))
+    return forward, reverse
+
+
 def test_gradients_of_a_converged_rollout_match_central_differences():
     log_theta = jnp.log(jnp.array([getattr(DAMPED, n) for n in GRAD_NAMES]))
-    reverse = np.asarray(jax.grad(_loss)(log_theta))
-    forward = np.asarray(jax.jacfwd(_loss)(log_theta))
+    forward, reverse = (np.asarray(d) for d in jax.jit(_derivatives)(log_theta))
     np.testing.assert_allclose(forward, reverse, rtol=1e-8)
     for i in range(len(GRAD_NAMES)):
         for eps in (1e-3, 1e-4, 1e-5):
