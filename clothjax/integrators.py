@@ -28,7 +28,7 @@ With the exact Jacobian that single step keeps each scheme's order (a Rosenbrock
 method); with the projected one (:mod:`clothjax.forces`) it is a W-method, and BDF2 and
 midpoint drop to first order. ``SolverConfig(newton_iterations=...)`` converges R(Δv) = 0
 (:mod:`clothjax.newton`), so that each scheme has its own order and dissipation whatever the
-matrix. ``tests/test_physics.py`` measures the orders.
+matrix. ``tests/test_physics.py`` measures the orders, ``tests/test_newton.py`` the converged ones.
 """
 
 from __future__ import annotations

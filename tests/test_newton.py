@@ -22,7 +22,7 @@ SOFT = cj.ClothParams(k_stretch=2.0, k_shear=1.0, k_bend=1e-4, d_stretch=0.0, d_
                       d_bend=0.0, k_drag=0.0)
 DAMPED = cj.ClothParams(k_stretch=2.0, k_shear=1.0, k_bend=1e-4, d_stretch=0.01, d_shear=0.01,
                         d_bend=1e-6, k_drag=0.1)
-SWING = cj.make_model(cj.grid_mesh(3, 3, 0.3, 0.3), pins=[12])
+SWING = cj.make_model(cj.grid_mesh(3, 3, 0.3, 0.3), pins=[12], coarse_aggregates=4)
 N_MAX = 512
 NEWTON = 20
 
@@ -35,8 +35,9 @@ def _solver(integrator, newton_iterations=0, newton_tol=None, preconditioner="bl
 
 
 def _converged(integrator):
-    # The midpoint solver is also the gradients' and the failure test's: it keeps MPCG's
-    # default two-level preconditioner, so that the Newton corrections run through it too.
+    # The midpoint solver is also the reference's, the gradients' and the failure test's: it
+    # takes the two-level preconditioner (the swing's 4 aggregates), so that the Newton
+    # corrections and the derivative iterations run through the coarse correction too.
     return _solver(integrator, NEWTON, preconditioner="two_level" if integrator == "midpoint" else "block_jacobi")
 
 
@@ -130,7 +131,7 @@ def test_midpoint_energy_drift_converged_against_linearised():
 
 
 def test_unconverged_newton_is_a_result_code_and_throws():
-    # At 50 ms steps the soft swing's simplified Newton iterations do not converge in 20.
+    # At 50 ms steps the soft swing's Newton iterations do not converge within 20 corrections.
     out = _run(_converged("midpoint"), 0.05, 40, throw=False)
     assert int(out.result) == cj.NEWTON_FAILED
     k = int(out.failed_step)
