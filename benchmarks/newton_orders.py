@@ -14,7 +14,8 @@ Parts:
   energy — the same swing over 200 steps of 5 ms with midpoint: max |E(t) − E(0)| (J) of the
            total energy (elastic, kinetic, gravitational), linearised and converged.
   cost   — an n×n hanging cloth (:mod:`benchmarks.hanging66`'s scene at ``--cost-n``, Table 3.1
-           constants) for ``--cost-steps`` steps from rest, projected Jacobian, default
+           constants; the default preconditioner, block Jacobi alone below 2,000 vertices) for
+           ``--cost-steps`` steps from rest, projected Jacobian, default
            ``cg_tol`` and ``newton_tol``, each integrator linearised and with
            ``--newton-iterations``: median ms/step of 3 runs after the compiling one, CG
            iterations and Newton corrections per step, and the result code (with the failing
