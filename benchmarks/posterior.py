@@ -1,13 +1,17 @@
 """Benchmark: a posterior over the seven constants on a 12 × 12 proxy, emcee against NUTS.
 
     python -m benchmarks.posterior [--patches 12] [--walkers 16] [--budget-s 1800]
-                                   [--nuts-warmup 100] [--nuts-samples 100] [--json out.json]
+                                   [--nuts-warmup 100] [--nuts-samples 100] [--devices N]
+                                   [--json out.json]
 
 The proxy: the swinging cloth of ``examples/swing`` (0.63 × 0.67 m held at its two top
 corners, released 60° from the vertical) on ``--patches``² patches, simulated by backward
 Euler at 1.25 ms, observed through 100 feature points per frame with 1 mm noise over 12
 fitted frames at 20 fps, and fitted by backward Euler at 5 ms (120 steps per rollout). After a
 fit from the truth:
+
+Walkers are shared over ``--devices`` host devices (default one per core:
+:mod:`fitting.devices`).
 
 1. the ensemble's one compiled call: half the walkers evaluated as ``jax.lax.map`` (a loop)
    against ``jax.vmap``, the median seconds of three calls after the compile;
@@ -64,11 +68,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--budget-s", type=float, default=1800.0, help="wall seconds for each emcee run at most")
     ap.add_argument("--nuts-warmup", type=int, default=100)
     ap.add_argument("--nuts-samples", type=int, default=100)
+    ap.add_argument("--devices", type=int, default=None,
+                    help="host devices the walkers are shared over (default: one per core; 1: one device)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
 
     import jax
 
+    from fitting.devices import split_cpu_into_cores
+
+    split_cpu_into_cores(a.devices)
     jax.config.update("jax_enable_x64", True)
 
     from fitting.config import NutsConfig, PosteriorConfig
@@ -76,7 +85,8 @@ def main(argv=None) -> dict:
     from fitting.posterior import analyse, sample_posterior
     from fitting.posterior_density import build_density, ensemble_log_prob, laplace_in_coordinates, with_coordinates
 
-    out = {"patches": a.patches, "walkers": a.walkers, "budget_s": a.budget_s, "device": jax.default_backend()}
+    out = {"patches": a.patches, "walkers": a.walkers, "budget_s": a.budget_s, "device": jax.default_backend(),
+           "devices": jax.local_device_count()}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()

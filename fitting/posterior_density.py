@@ -206,16 +206,34 @@ def ensemble_mode(mode: str, n_vertices: int, backend: str | None = None) -> str
     return "vmap" if n_vertices <= VMAP_MAX_VERTICES else "map"
 
 
+def ensemble_devices(batch: int) -> int:
+    """How many of the default backend's local devices share a batch of ``batch`` walkers: the
+    most that divide it evenly (1 on a single device)."""
+    n = jax.local_device_count()
+    return max(d for d in range(1, n + 1) if batch % d == 0)
+
+
 @eqx.filter_jit
-def _ensemble(density: LogDensity, problem: Problem, z, mode: str):
+def _ensemble(density: LogDensity, problem: Problem, z, mode: str, devices: int):
     f = lambda zi: density(problem, zi)  # noqa: E731
-    return jax.vmap(f)(z) if mode == "vmap" else jax.lax.map(f, z)
+    local = (lambda zs: jax.vmap(f)(zs)) if mode == "vmap" else (lambda zs: jax.lax.map(f, zs))  # noqa: E731
+    if devices == 1:
+        return local(z)
+    # each device evaluates its slice of the walkers; the rollouts carry no collective, so the
+    # replication check (which cannot see through the solver's loops) is off
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), ("walkers",))
+    spec = jax.sharding.PartitionSpec("walkers")
+    return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(z)
 
 
 def ensemble_log_prob(density: LogDensity, problem: Problem, z, mode: str = "auto") -> np.ndarray:
-    """log p at each row of z (B, D), in one compiled call (``vmap`` or ``map``)."""
+    """log p at each row of z (B, D), in one compiled call: ``vmap`` or ``map`` over the
+    walkers, each of :func:`ensemble_devices` local devices taking an equal slice (on a CPU,
+    one device per core with :func:`fitting.devices.split_cpu_into_cores`)."""
+    z = jnp.asarray(z)
+    devices = ensemble_devices(z.shape[0])
     mode = ensemble_mode(mode, problem.x0.shape[0])
-    return np.asarray(_ensemble(density, problem, jnp.asarray(z), mode))
+    return np.asarray(_ensemble(density, problem, z, mode, devices))
 
 
 def laplace_in_coordinates(density: LogDensity, theta_hat, cov_theta) -> tuple[np.ndarray, np.ndarray]:

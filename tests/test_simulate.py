@@ -152,9 +152,10 @@ def test_active_frames_simulates_a_prefix_and_holds_the_rest():
 
     y = jnp.log(jnp.array([100.0, 2e-6]))
     short, held, full = frames(y, 3), frames(y, 6, 3), frames(y, 6, 6)
-    assert np.array_equal(np.asarray(held[:3]), np.asarray(short))
-    assert np.array_equal(np.asarray(held[3:]), np.broadcast_to(np.asarray(short[2]), (3,) + short.shape[1:]))
-    assert np.array_equal(np.asarray(full[:3]), np.asarray(short))
+    # (separate compiled programs agree to roundoff; the held frames copy frame k exactly)
+    np.testing.assert_allclose(np.asarray(held[:3]), np.asarray(short), rtol=1e-12, atol=1e-15)
+    assert np.array_equal(np.asarray(held[3:]), np.broadcast_to(np.asarray(held[2]), (3,) + short.shape[1:]))
+    np.testing.assert_allclose(np.asarray(full[:3]), np.asarray(short), rtol=1e-12, atol=1e-15)
     # Frame 2's derivatives with 3 active frames against all 6 active (whose frame 2 is the
     # 3-frame rollout's last): one compiled program, the active count traced.
     jf = jax.jit(lambda active: jax.jacfwd(lambda t: frames(t, 6, active)[2].sum())(y))

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from fitting.config import ConfigError, dump_config, load_config
-from fitting.posterior_density import (VMAP_MAX_VERTICES, LogDensity, build_density, ensemble_log_prob, ensemble_mode,
-                                       log_z3_huber, with_coordinates)
+from fitting.posterior_density import (VMAP_MAX_VERTICES, LogDensity, _ensemble, build_density, ensemble_devices,
+                                       ensemble_log_prob, ensemble_mode, log_z3_huber, with_coordinates)
 from fitting.posterior_emcee import burn_thin, run_emcee, stop_rule
 
 from .synthetic_scenes import SEVEN, fabric, make_capture, truth_values, write_fabric
@@ -170,6 +170,10 @@ def test_cli_samples_the_tiny_swing_and_writes_every_output(tmp_path):
     z[2, 6] -= math.log(11.0)                       # k_drag below its lower bound
     lp = ensemble_log_prob(dens, problem, z, "map")
     assert np.isfinite(lp[[0, 3, 4, 5, 6, 7]]).all() and lp[1] == -np.inf and lp[2] == -np.inf
+    # the walkers were shared over the two host devices (conftest); one device gives the same
+    # (to the solver's roundoff: it is another compiled program)
+    assert ensemble_devices(len(z)) == 2 and ensemble_devices(7) == 1
+    np.testing.assert_allclose(np.asarray(_ensemble(dens, problem, jnp.asarray(z), "map", 1)), lp, rtol=1e-9)
 
     # a fit.json for this configuration is reused (the truth, 10 % standard errors, uncorrelated)
     out = tmp_path / "out"
@@ -248,3 +252,14 @@ def test_auto_ensemble_batches_small_cloths_and_loops_over_large_ones_on_a_cpu()
     assert ensemble_mode("auto", VMAP_MAX_VERTICES + 1, "cpu") == "map"
     assert ensemble_mode("auto", 10_000, "gpu") == "vmap"
     assert ensemble_mode("vmap", 10_000, "cpu") == "vmap" and ensemble_mode("map", 4, "gpu") == "map"
+
+
+def test_cpu_split_changes_nothing_once_named_or_started(monkeypatch):
+    import os
+
+    from fitting.devices import split_cpu_into_cores
+
+    assert split_cpu_into_cores() == 0                       # conftest names the device count
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
+    jax.devices()                                            # the backend has started
+    assert split_cpu_into_cores() == 0 and "device_count" not in os.environ["XLA_FLAGS"]
