@@ -13,13 +13,13 @@
 # only put into k_drag.
 #
 # 1. Truth: a swinging cloth and a corner lift, simulated with known constants by the
-#    linearised implicit midpoint rule with the exact Jacobian (second order) at a fine step;
-#    the fitter sees them only through sampled feature points with 1 mm noise.
+#    implicit midpoint rule converged by Newton iterations (second order, little dissipation)
+#    at a fine step; the fitter sees them only through sampled feature points with 1 mm noise.
 # 2. Fits of the seven constants with backward Euler at h = 1…40 ms (from the truth, so that
 #    each fit finds the optimum at its h), against the first-order prediction.
 # 3. The ridge: the posteriors at several h (Laplace at every h, emcee at some), and the
 #    measured slope ∂d/∂h next to −k.
-# 4. The same fits with BDF2 and midpoint.
+# 4. The same fits with BDF2 and midpoint, each step converged by Newton iterations.
 # 5. Transfer: constants fitted at h1 simulated at h2, trajectory RMS against the truth; then
 #    the remedy d + k·h1 − k·h2, and the low-dissipation integrator.
 # 6. Calibration: simulation-based calibration of the Laplace intervals and of emcee on a
@@ -50,18 +50,28 @@ PAIRS = (("d_stretch", "k_stretch"), ("d_shear", "k_shear"), ("d_bend", "k_bend"
 WORK = Path(__file__).resolve().parent.parent / "results" / STUDY   # git-ignored job files
 FULL = {"scenes": ["swing", "corner_lift"], "size": 0.4, "patches": 8, "frames": 21, "fps": 25.0,
         "hs_ms": [1, 2, 5, 10, 20, 40], "integrators": ["backward_euler", "bdf2", "midpoint"],
-        "truth_dt": 5e-4, "features_per_frame": 100, "noise_mm": 1.0, "max_steps": 20,
+        "truth_dt": 5e-4, "truth_solver": {"jacobian": "projected", "cg_tol": 1e-10, "newton_iterations": 20,
+                                           "newton_tol": 1e-8},
+        "newton_iterations": 20, "features_per_frame": 100, "noise_mm": 1.0, "max_steps": 20,
         "posterior_hs_ms": [20, 40], "posterior": {"walkers": 16, "max_steps": 1000, "check_every": 100,
                                                    "tau_factor": 50.0, "tau_rtol": 0.01},
         "sbc": {"replicates": 20}}
 QUICK = {"scenes": ["swing"], "size": 0.4, "patches": 3, "frames": 5, "fps": 25.0, "hs_ms": [20, 40],
-         "integrators": ["backward_euler"], "truth_dt": 5e-3, "features_per_frame": 30, "noise_mm": 1.0,
+         "integrators": ["backward_euler"], "truth_dt": 5e-3,
+         # the linearised truth: the quick mode checks that the study runs, not the truth's order
+         "truth_solver": {"jacobian": "exact", "cg_tol": 1e-10}, "newton_iterations": 20, "features_per_frame": 30, "noise_mm": 1.0,
          "max_steps": 8, "posterior_hs_ms": [40],
          "posterior": {"walkers": 16, "max_steps": 60, "check_every": 20, "tau_factor": 50.0, "tau_rtol": 0.01},
          # the replicates' problem has the sweep's shapes and solver settings, so they share its compilations
          "sbc": {"replicates": 2, "patches": [3, 3], "frames": 5, "fps": 25.0, "dt": 0.02, "features_per_frame": 30,
                  "optimiser": {"windows": "all", "max_steps": 8}, "one_step_frames": 8,
                  "emcee": {"max_steps": 40, "check_every": 20}}}
+
+
+def truth_solver_text(solver: dict) -> str:
+    """How the truth was simulated, in words."""
+    kind = "Newton-converged" if solver.get("newton_iterations") else "linearised"
+    return f"{kind} implicit midpoint, {solver['jacobian']} Jacobian, MPCG tolerance {solver['cg_tol']:g}"
 
 
 # %% scenes
@@ -85,7 +95,7 @@ def scene_dicts(name: str, cfg: dict, constants: dict) -> tuple[dict, dict]:
         raise ValueError(f"scene must be 'swing' or 'corner_lift', got {name!r}")
     scene = {"gravity": [0, 9.81, 0], "handles": handles}
     truth = {"name": name, "cloth": cloth, "scene": scene, "placement": placement, "constants": constants,
-             "simulation": {"dt": cfg["truth_dt"], "integrator": "midpoint", "jacobian": "exact", "cg_tol": 1e-10},
+             "simulation": {"dt": cfg["truth_dt"], "integrator": "midpoint", **cfg["truth_solver"]},
              "frames": {"count": cfg["frames"], "fps": cfg["fps"]},
              "features": {"per_frame": cfg["features_per_frame"], "noise_mm": cfg["noise_mm"], "seed": 0},
              "dense": {"grid": [16, 16], "noise_mm": 0.0}}
@@ -96,7 +106,9 @@ def fabric(base: dict, folder: Path, h: float, integrator: str, truth: dict, cfg
     """fabric.yaml mapping: the seven constants free from the truth within 100× of it."""
     return {**base, "capture": {"path": str(folder / "capture_out")},
             "simulation": {"dt": h, "integrator": integrator, "jacobian": "projected", "cg_tol": 1e-10,
-                           "derivative_cg_tol": 1e-10},
+                           "derivative_cg_tol": 1e-10,
+                           # BDF2 and midpoint converged, so that each shows its own dissipation
+                           "newton_iterations": 0 if integrator == "backward_euler" else cfg["newton_iterations"]},
             "fit": {"parameters": {k: {"init": truth[k], "bounds": [truth[k] / 100, truth[k] * 100]} for k in SEVEN},
                     "loss": {"features": {"noise_mm": cfg["noise_mm"]}},
                     "optimiser": {"windows": "all", "max_steps": cfg["max_steps"]}}}
@@ -284,7 +296,7 @@ def main(argv=None) -> dict:
 
     # %% numbers
     res = {"config": cfg, "truth": constants,
-           "truth_solver": "linearised implicit midpoint, exact Jacobian, MPCG tolerance 1e-10",
+           "truth_solver": truth_solver_text(cfg["truth_solver"]),
            "fits": {k: {kk: vv for kk, vv in v.items() if kk != "cov_log"} for k, v in fits.items()},
            "slopes": slopes, "transfer": matrices,
            "posteriors": {k: {kk: vv for kk, vv in v.items() if kk != "values"} | {"summary": post_summary(v)}
@@ -536,9 +548,10 @@ recovery of damping parameters ill-posed, since a given set of recovered damping
 necessarily be retargetted to yield similar motion."
 
 **Setup.** {cfg['patches']} × {cfg['patches']} patches, {cfg['size']} m square, {cfg['frames']} frames at
-{f3(cfg['fps'])} fps; truth: {r['truth_solver']} at {f3(1e3 * cfg['truth_dt'])} ms (Newton-converged
-midpoint is not available in the simulator); {cfg['features_per_frame']} feature points per frame with
-{f3(cfg['noise_mm'])} mm noise; fits of the seven constants (projected Jacobian, MPCG tolerance 1e-10),
+{f3(cfg['fps'])} fps; truth: {r['truth_solver']} at {f3(1e3 * cfg['truth_dt'])} ms;
+{cfg['features_per_frame']} feature points per frame with
+{f3(cfg['noise_mm'])} mm noise; fits of the seven constants (projected Jacobian, MPCG tolerance 1e-10,
+BDF2 and midpoint converged by up to {cfg['newton_iterations']} Newton corrections per step),
 started at the truth, Levenberg–Marquardt over the whole window. First-order prediction d − k·h
 for the three B&W terms; for k_drag, k_drag − ρω²h/q with ω² = 3g/(2L) = {f3(gravity_omega2(cfg))} s⁻²
 (the gravity swing of the sheet) and q the drag convention's share.

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import yaml
-from pydantic import (BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError,
+from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PositiveInt, ValidationError,
                       field_validator, model_validator)
 
 from clothjax.params import PARAM_FIELDS, TABLE_3_1
@@ -176,7 +176,9 @@ class InitialStateConfig(_Frozen):
 
 class SimulationConfig(_Frozen):
     """``simulation``: ``dt`` (s) and ``substeps`` per captured frame interval (``auto``:
-    interval / dt, which must be whole), and the solver (:class:`clothjax.SolverConfig`)."""
+    interval / dt, which must be whole), and the solver (:class:`clothjax.SolverConfig`);
+    ``newton_iterations`` > 0 converges each implicit step (BDF2 and midpoint then reach
+    second order with the projected Jacobian), to ``newton_tol`` (default: the simulator's)."""
 
     dt: PositiveFloat = 5e-3
     substeps: PositiveInt | Literal["auto"] = "auto"
@@ -185,6 +187,16 @@ class SimulationConfig(_Frozen):
     cg_tol: float = Field(default=1e-6, gt=0, lt=1)
     derivative_cg_tol: float = Field(default=1e-7, gt=0, lt=1)
     cg_max_iter: PositiveInt = 1500
+    newton_iterations: NonNegativeInt = 0
+    newton_tol: float | None = Field(default=None, gt=0, lt=1)
+
+    def solver(self) -> cj.SolverConfig:
+        """The simulator's solver configuration of this section."""
+        import clothjax as cj
+
+        return cj.SolverConfig(integrator=self.integrator, jacobian=self.jacobian, cg_tol=self.cg_tol,
+                               derivative_cg_tol=self.derivative_cg_tol, cg_max_iter=self.cg_max_iter,
+                               newton_iterations=self.newton_iterations, newton_tol=self.newton_tol)
 
 
 class ParameterConfig(_Frozen):

@@ -309,8 +309,7 @@ def build_scene(cfg: FitConfig, capture: CaptureData) -> Scene:
     except ValueError as exc:
         raise ConfigError(f"scene: {exc}") from None
     sim = cfg.simulation
-    solver = cj.SolverConfig(integrator=sim.integrator, jacobian=sim.jacobian, cg_tol=sim.cg_tol,
-                             derivative_cg_tol=sim.derivative_cg_tol, cg_max_iter=sim.cg_max_iter)
+    solver = sim.solver()
     state0 = cj.initial_state(model, x=x0, v=v0_, t=t0)
     corr = cfg.initial_state.correction
     basis = bilinear_basis(uv, (u0, v0), (w, h), corr.grid) if corr is not None else None

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, PositiveFloat, PositiveInt
+from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
 
 from .config import ClothConfig, ConfigError, SceneConfig, Vec3, _Frozen, parse_config, read_yaml
 
@@ -42,10 +42,21 @@ class PlacementConfig(_Frozen):
 
 
 class TruthSimulation(_Frozen):
+    """The truth's solver (:class:`clothjax.SolverConfig`'s fields of the same names)."""
+
     dt: PositiveFloat = 1.25e-3
     integrator: Literal["backward_euler", "bdf2", "midpoint"] = "backward_euler"
     jacobian: Literal["exact", "projected"] = "projected"
     cg_tol: float = Field(default=1e-8, gt=0, lt=1)
+    newton_iterations: NonNegativeInt = 0
+    newton_tol: float | None = Field(default=None, gt=0, lt=1)
+
+    def solver(self):
+        """The simulator's solver configuration."""
+        import clothjax as cj
+
+        return cj.SolverConfig(integrator=self.integrator, jacobian=self.jacobian, cg_tol=self.cg_tol,
+                               newton_iterations=self.newton_iterations, newton_tol=self.newton_tol)
 
 
 class TruthFrames(_Frozen):
@@ -134,7 +145,7 @@ def simulate_truth(cfg: TruthConfig) -> dict:
     control = merge_controls(tracks)
     params = truth_params(cfg)
     sim = cfg.simulation
-    solver = cj.SolverConfig(integrator=sim.integrator, jacobian=sim.jacobian, cg_tol=sim.cg_tol)
+    solver = sim.solver()
     substeps = int(round(1.0 / (cfg.frames.fps * sim.dt)))
     if abs(substeps * sim.dt * cfg.frames.fps - 1.0) > 1e-6:
         raise ConfigError(f"simulation.dt: 1/fps = {1 / cfg.frames.fps:.6g} s is not a whole number of steps "

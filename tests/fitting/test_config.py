@@ -84,6 +84,18 @@ def test_frame_off_the_time_grid(tmp_path, swing_capture):
     assert "simulation.dt" in msg and "whole number" in msg
 
 
+def test_newton_keys_reach_the_solver_and_bad_ones_are_named(tmp_path, swing_capture):
+    d = fabric(swing_capture)
+    d["simulation"].update(integrator="midpoint", newton_iterations=5, newton_tol=1e-9)
+    sim = load_config(write_fabric(tmp_path / "fabric.yaml", d)).simulation
+    solver = sim.solver()
+    assert (solver.integrator, solver.newton_iterations, solver.newton_tol) == ("midpoint", 5, 1e-9)
+    for key, bad in (("newton_iterations", -1), ("newton_iterations", 1.5), ("newton_tol", 2.0)):
+        d = fabric(swing_capture)
+        d["simulation"][key] = bad
+        assert f"simulation.{key}" in _error(tmp_path, d)
+
+
 def test_skipped_frames_are_left_out_and_listed(tmp_path, swing_capture):
     with np.load(swing_capture / "capture_out" / "capture.npz") as z:
         data = {k: z[k] for k in z.files}
