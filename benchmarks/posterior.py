@@ -1,8 +1,8 @@
 """Benchmark: a posterior over the seven constants on a 12 × 12 proxy, emcee against NUTS.
 
     python -m benchmarks.posterior [--patches 12] [--walkers 16] [--budget-s 1800]
-                                   [--nuts-warmup 100] [--nuts-samples 100] [--devices N]
-                                   [--json out.json]
+                                   [--nuts-warmup 100] [--nuts-samples 100] [--no-nuts]
+                                   [--coords log,linear] [--devices N] [--json out.json]
 
 The proxy: the swinging cloth of ``examples/swing`` (0.63 × 0.67 m held at its two top
 corners, released 60° from the vertical) on ``--patches``² patches, simulated by backward
@@ -70,14 +70,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--nuts-samples", type=int, default=100)
     ap.add_argument("--devices", type=int, default=None,
                     help="host devices the walkers are shared over (default: one per core; 1: one device)")
+    ap.add_argument("--coords", default="log,linear", help="emcee's parameterisations to run, comma-separated")
+    ap.add_argument("--no-nuts", action="store_true", help="leave NUTS out")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
 
     import jax
 
-    from fitting.devices import split_cpu_into_cores
+    from fitting.devices import configure_cpu
 
-    split_cpu_into_cores(a.devices)
+    configure_cpu(n=a.devices)
     jax.config.update("jax_enable_x64", True)
 
     from fitting.config import NutsConfig, PosteriorConfig
@@ -125,7 +127,7 @@ def main(argv=None) -> dict:
         step_s = 2 * timing[mode]["median_s"]
         out["ensemble_choice"] = mode
 
-        for coords in ("log", "linear"):
+        for coords in a.coords.split(","):
             dens = with_coordinates(density, coords)
             steps = int(a.budget_s / step_s)
             pc = PosteriorConfig(walkers=a.walkers, runs=1, max_steps=max(200, steps), parameterisation=coords,
@@ -146,12 +148,15 @@ def main(argv=None) -> dict:
                                       "acceptance": doc["runs"][0]["acceptance"]}
             print(f"emcee {coords}: {out[f'emcee_{coords}']}", flush=True)
 
-        pc = PosteriorConfig(sampler="nuts", nuts=NutsConfig(chains=1, warmup=a.nuts_warmup, samples=a.nuts_samples))
-        res = sample_posterior(density, problem, theta, cov, pc, path=tmp / "nuts.h5", progress=True)
-        doc = analyse(res, density, free, theta, cov)["nuts"]
-        out["nuts"] = {k: doc[k] for k in ("samples", "acceptance", "gradient_evaluations_per_transition", "divergent",
-                                           "min_ess_bulk", "seconds", "compile_seconds", "ess_per_second")}
-        print(f"nuts: {out['nuts']}", flush=True)
+        if not a.no_nuts:
+            pc = PosteriorConfig(sampler="nuts", nuts=NutsConfig(chains=1, warmup=a.nuts_warmup,
+                                                                 samples=a.nuts_samples))
+            res = sample_posterior(density, problem, theta, cov, pc, path=tmp / "nuts.h5", progress=True)
+            doc = analyse(res, density, free, theta, cov)["nuts"]
+            out["nuts"] = {k: doc[k] for k in ("samples", "acceptance", "gradient_evaluations_per_transition",
+                                               "divergent", "min_ess_bulk", "seconds", "compile_seconds",
+                                               "ess_per_second")}
+            print(f"nuts: {out['nuts']}", flush=True)
     if a.json:
         a.json.write_text(json.dumps(out, indent=2))
     print(json.dumps(out, indent=2))

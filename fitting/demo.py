@@ -29,6 +29,9 @@ def main(argv=None) -> int:
 
     import jax
 
+    from .devices import configure_cpu
+
+    configure_cpu(split=False)              # before JAX's backend starts
     jax.config.update("jax_enable_x64", True)
     from capture.run import main as capture_main
 

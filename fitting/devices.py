@@ -1,35 +1,43 @@
-"""One JAX device per CPU core, so that a posterior's walkers run on every core.
+"""XLA:CPU settings of the command-line runs: faster compiles, and one JAX device per core.
 
-A batch of walkers evaluated in one compiled call runs as one program, and XLA:CPU spreads one
-program's kernels over its cores poorly (short kernels wait on each other's thread hand-offs;
-:mod:`clothjax.cpu`). Split into one host device per core (XLA's
-``--xla_force_host_platform_device_count``), :func:`fitting.posterior_density.ensemble_log_prob`
-gives each device an equal slice of the walkers and the cores work side by side.
+* **Classic emitters** (``--xla_cpu_use_fusion_emitters=false``). A fit compiles a rollout,
+  its forward-mode Jacobian and its gradient, and XLA:CPU's newer (MLIR) fusion emitters take
+  about twice as long to compile them as its classic ones, for no faster run
+  (``benchmarks/RESULTS.md``, "Test suite" and "posterior").
+* **One host device per core** (``--xla_force_host_platform_device_count``). A batch of
+  walkers evaluated in one compiled call runs as one program, and XLA:CPU spreads one
+  program's kernels over its cores poorly (:mod:`clothjax.cpu`). Split into one device per
+  core, :func:`fitting.posterior_density.ensemble_log_prob` gives each device an equal slice
+  of the walkers, and the cores work side by side. Every other program runs on the first
+  device, as before; on an accelerator the flag changes nothing (it is the host platform's).
 
-The flag is read when JAX starts its backend, so :func:`split_cpu_into_cores` must run before
-the first computation or device query; the command-line entry points call it first. It changes
-nothing on an accelerator (the flag is the host platform's) and nothing a fit computes: every
-other program runs on the first device, as before.
+Both are read when JAX starts its backend, so :func:`configure_cpu` must run before the first
+computation or device query; the command-line entry points call it first.
 """
 
 from __future__ import annotations
 
 import os
 
-FLAG = "--xla_force_host_platform_device_count"
+CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+DEVICE_COUNT = "--xla_force_host_platform_device_count"
 
 
-def split_cpu_into_cores(n: int | None = None) -> int:
-    """Ask XLA for ``n`` host devices (default: the cores this process may run on), unless
-    ``XLA_FLAGS`` already names a count or JAX's backend has started (then it changes nothing).
-    Returns the count asked for, or 0 where nothing was changed."""
+def configure_cpu(*, split: bool = True, n: int | None = None) -> list[str]:
+    """Add the classic-emitter flag and (``split``) ``n`` host devices (default: the cores this
+    process may run on) to ``XLA_FLAGS``. A flag ``XLA_FLAGS`` already names is left as it is,
+    and nothing changes once JAX's backend has started. Returns the flags added."""
     from clothjax.jax_private import PRIVATE
 
+    if PRIVATE is not None and PRIVATE.backends_are_initialized():
+        return []
     flags = os.environ.get("XLA_FLAGS", "")
-    if FLAG in flags or (PRIVATE is not None and PRIVATE.backends_are_initialized()):
-        return 0
+    added = []
+    if CLASSIC_EMITTERS.split("=")[0] not in flags:
+        added.append(CLASSIC_EMITTERS)
     n = len(os.sched_getaffinity(0)) if n is None else int(n)
-    if n < 2:
-        return 0
-    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
-    return n
+    if split and n > 1 and DEVICE_COUNT not in flags:
+        added.append(f"{DEVICE_COUNT}={n}")
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join([flags, *added]).strip()
+    return added

@@ -293,9 +293,9 @@ def main(argv=None) -> int:
 
     import jax
 
-    from .devices import split_cpu_into_cores
+    from .devices import configure_cpu
 
-    split_cpu_into_cores()                  # the walkers on every core (before JAX's backend starts)
+    configure_cpu()                         # the walkers on every core (before JAX's backend starts)
     jax.config.update("jax_enable_x64", True)
     from .config import load_config
 

@@ -229,7 +229,7 @@ def _ensemble(density: LogDensity, problem: Problem, z, mode: str, devices: int)
 def ensemble_log_prob(density: LogDensity, problem: Problem, z, mode: str = "auto") -> np.ndarray:
     """log p at each row of z (B, D), in one compiled call: ``vmap`` or ``map`` over the
     walkers, each of :func:`ensemble_devices` local devices taking an equal slice (on a CPU,
-    one device per core with :func:`fitting.devices.split_cpu_into_cores`)."""
+    one device per core with :func:`fitting.devices.configure_cpu`)."""
     z = jnp.asarray(z)
     devices = ensemble_devices(z.shape[0])
     mode = ensemble_mode(mode, problem.x0.shape[0])

@@ -138,9 +138,9 @@ def main(argv=None) -> int:
             from .posterior import check_config
 
             check_config(cfg)
-            from .devices import split_cpu_into_cores
+        from .devices import configure_cpu
 
-            split_cpu_into_cores()          # the walkers on every core (before JAX's backend starts)
+        configure_cpu(split=cfg.posterior is not None)   # before JAX's backend starts
         if a.dry_run:
             _, scene, free, problem, windows = prepare(cfg)
             print(yaml.safe_dump(dump_config(cfg), sort_keys=False), end="")

@@ -254,12 +254,29 @@ def test_auto_ensemble_batches_small_cloths_and_loops_over_large_ones_on_a_cpu()
     assert ensemble_mode("vmap", 10_000, "cpu") == "vmap" and ensemble_mode("map", 4, "gpu") == "map"
 
 
-def test_cpu_split_changes_nothing_once_named_or_started(monkeypatch):
+def test_cpu_configuration_changes_nothing_once_the_backend_started(monkeypatch):
     import os
 
-    from fitting.devices import split_cpu_into_cores
+    from fitting.devices import configure_cpu
 
-    assert split_cpu_into_cores() == 0                       # conftest names the device count
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
     jax.devices()                                            # the backend has started
-    assert split_cpu_into_cores() == 0 and "device_count" not in os.environ["XLA_FLAGS"]
+    assert configure_cpu() == [] and os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=0"
+
+
+def test_cpu_configuration_adds_only_the_flags_not_named(monkeypatch):
+    import os
+
+    from clothjax.jax_private import PRIVATE
+    from fitting import devices
+
+    if PRIVATE is not None:                                  # as before JAX's backend starts
+        monkeypatch.setattr(PRIVATE, "backends_are_initialized", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+    assert devices.configure_cpu() == [devices.CLASSIC_EMITTERS]
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=3", devices.CLASSIC_EMITTERS]
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert devices.configure_cpu(n=4) == [devices.CLASSIC_EMITTERS, f"{devices.DEVICE_COUNT}=4"]
+    assert devices.configure_cpu(n=4) == []                  # now named
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert devices.configure_cpu(split=False, n=4) == [devices.CLASSIC_EMITTERS]
