@@ -41,6 +41,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from clothjax.stretch_shear import uv_weights
+
 from .observe import barycentric
 
 HUBER = 2.0
@@ -96,9 +98,7 @@ def place_frame(uv: np.ndarray, faces: np.ndarray, patches: tuple[int, int], sam
         Ww = sp.diags(weights) @ W
         A = (W.T @ Ww + lam2 * (D.T @ D) + 1e-12 * lam2 * sp.eye(n)).tocsc()
         X = spla.splu(A).solve(np.asarray(W.T @ (weights[:, None] * p)))
-        res = np.linalg.norm(W @ X - p, axis=1)
-        sigma = max(1.4826 * np.median(res), noise) + 1e-9
-        weights = np.minimum(1.0, HUBER * sigma / np.maximum(res, 1e-300))
+        weights = _huber_weights(W @ X - p, noise)
     if strain_weight > 0:
         X = _strain_aware(X, np.asarray(uv, float), np.asarray(faces), W, p, weights, lam2 * (D.T @ D),
                           strain_weight, noise=noise)
@@ -107,13 +107,20 @@ def place_frame(uv: np.ndarray, faces: np.ndarray, patches: tuple[int, int], sam
     return X, seen
 
 
+def _huber_weights(misfit: np.ndarray, noise: float) -> np.ndarray:
+    """IRLS weights (m,) of Huber's ρ for the samples' misfits (m, 3), with σ their median
+    absolute deviation, never below ``noise``."""
+    res = np.linalg.norm(misfit, axis=1)
+    sigma = max(1.4826 * np.median(res), noise) + 1e-9
+    return np.minimum(1.0, HUBER * sigma / np.maximum(res, 1e-300))
+
+
 def _conditions(uv: np.ndarray, faces: np.ndarray):
     """Rest areas (T,) m² and the weights cu, cv (T, 3) with w_u = Σ_k cu_k x_k, w_v = Σ_k cv_k x_k."""
     d1, d2 = uv[faces[:, 1]] - uv[faces[:, 0]], uv[faces[:, 2]] - uv[faces[:, 0]]
     M = np.stack([d1, d2], axis=-1)                            # (T, 2, 2): columns Δuv_1, Δuv_2
     inv = np.linalg.inv(M)                                     # [w_u w_v] = [Δx_1 Δx_2] M⁻¹
-    cu = np.column_stack([-inv[:, 0, 0] - inv[:, 1, 0], inv[:, 0, 0], inv[:, 1, 0]])
-    cv = np.column_stack([-inv[:, 0, 1] - inv[:, 1, 1], inv[:, 0, 1], inv[:, 1, 1]])
+    cu, cv = (np.asarray(c).T for c in uv_weights(inv))
     return 0.5 * np.abs(np.linalg.det(M)), cu, cv
 
 
@@ -172,7 +179,5 @@ def _strain_aware(X: np.ndarray, uv: np.ndarray, faces: np.ndarray, W: sp.csr_ma
             x, f_old, f = x + t * dx, f, f_new
             if f_old - f <= 1e-6 * f:
                 break
-        res = np.linalg.norm(W @ x.reshape(n, 3) - p, axis=1)
-        sigma = max(1.4826 * np.median(res), noise) + 1e-9
-        weights = np.minimum(1.0, HUBER * sigma / np.maximum(res, 1e-300))
+        weights = _huber_weights(W @ x.reshape(n, 3) - p, noise)
     return x.reshape(n, 3)

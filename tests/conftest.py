@@ -4,16 +4,16 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 # The tests compile many programs and run each briefly, so compile time is what they cost:
-# LLVM's optimisation passes cost more than they save at run time, and XLA:CPU's fusion
-# emitters (MLIR) take about twice as long to compile a rollout as its classic ones
-# (benchmarks/RESULTS.md, "Test suite"). Read when JAX starts its backend; test subprocesses
-# inherit them.
-# Two host devices, so that the posterior's walkers are shared over devices in the tests as
-# they are in the command-line runs (fitting.devices); every other program runs on the first.
-for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false",
-              "--xla_force_host_platform_device_count=2"):
-    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
+# LLVM's optimisation passes cost more than they save at run time. Read when JAX starts its
+# backend; test subprocesses inherit it.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# The command-line runs' XLA:CPU settings (fitting.devices): the classic emitters, which
+# compile a rollout in about half the time, and two host devices, so that the posterior's
+# walkers are shared over devices as they are there; every other program runs on the first.
+from fitting.devices import configure_cpu  # noqa: E402
+
+configure_cpu(n=2)
 
 # No on-disk compilation cache for the fitting CLI's runs in the tests: writing each program
 # to it doubled a rollout test's compile time (92 s against 43 s).
