@@ -11,17 +11,14 @@ $(BIN)/activate: pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	touch $(BIN)/activate
 
-.PHONY: venv demo test test-slow bench
+.PHONY: venv demo test bench
 venv: $(BIN)/activate
 
 demo: venv
 	$(BIN)/python -m fitting.demo --out results/demo
 
 test: venv
-	$(BIN)/python -m pytest -n 2 --dist loadfile -q --durations=15 -m "not slow" tests
-
-test-slow: venv
-	$(BIN)/python -m pytest -n 2 --dist loadfile -q --durations=15 -m slow tests
+	$(BIN)/python -m pytest -n 2 --dist loadfile -q --durations=15 tests
 
 bench: venv
 	$(BIN)/python -m benchmarks.hanging66

@@ -2,7 +2,8 @@
 
     python -m benchmarks.posterior [--patches 12] [--walkers 16] [--budget-s 1800]
                                    [--nuts-warmup 100] [--nuts-samples 100] [--no-nuts]
-                                   [--coords log,linear] [--devices N] [--json out.json]
+                                   [--coords log,linear] [--moves stretch,de] [--devices N]
+                                   [--json out.json]
 
 The proxy: the swinging cloth of ``examples/swing`` (0.63 × 0.67 m held at its two top
 corners, released 60° from the vertical) on ``--patches``² patches, simulated by backward
@@ -15,7 +16,7 @@ Walkers are shared over ``--devices`` host devices (default one per core:
 
 1. the ensemble's one compiled call: half the walkers evaluated as ``jax.lax.map`` (a loop)
    against ``jax.vmap``, the median seconds of three calls after the compile;
-2. emcee in ``log`` and in ``linear`` coordinates, each run to the stopping rule (N > 50 τ,
+2. emcee in ``log`` and in ``linear`` coordinates, with each of ``--moves``, each run to the stopping rule (N > 50 τ,
    τ changed by < 1 %) or until its share of ``--budget-s`` is spent: τ per coordinate, the
    steps, whether the rule was met, and the wall time to 50 τ (measured, or extrapolated
    from the seconds per step where the budget ran out);
@@ -71,6 +72,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--devices", type=int, default=None,
                     help="host devices the walkers are shared over (default: one per core; 1: one device)")
     ap.add_argument("--coords", default="log,linear", help="emcee's parameterisations to run, comma-separated")
+    ap.add_argument("--moves", default="stretch", help="emcee's proposals to run (stretch, de), comma-separated")
     ap.add_argument("--no-nuts", action="store_true", help="leave NUTS out")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -127,26 +129,28 @@ def main(argv=None) -> dict:
         step_s = 2 * timing[mode]["median_s"]
         out["ensemble_choice"] = mode
 
-        for coords in a.coords.split(","):
+        runs = [(c, m) for c in a.coords.split(",") for m in a.moves.split(",")]
+        for coords, moves in runs:
             dens = with_coordinates(density, coords)
-            steps = int(a.budget_s / step_s)
+            steps = int(a.budget_s / len(runs) / step_s)
             pc = PosteriorConfig(walkers=a.walkers, runs=1, max_steps=max(200, steps), parameterisation=coords,
-                                 ensemble=mode, init_scale=0.5)
+                                 moves=moves, ensemble=mode, init_scale=0.5)
+            key = f"emcee_{coords}" + ("" if moves == "stretch" else f"_{moves}")
             t0 = time.perf_counter()
-            res = sample_posterior(dens, problem, theta, cov, pc, path=tmp / f"{coords}.h5", progress=True)
+            res = sample_posterior(dens, problem, theta, cov, pc, path=tmp / f"{key}.h5", progress=True)
             wall = time.perf_counter() - t0
             run = res["emcee"][0]
             doc = analyse(res, dens, free, theta, cov)["emcee"]
             per_step = run.seconds / run.iterations
-            out[f"emcee_{coords}"] = {"steps": run.iterations, "converged": run.converged, "reason": run.reason,
-                                      "tau": dict(zip(dens.coordinate_names, run.tau.tolist())),
-                                      "tau_max": float(np.max(run.tau)), "seconds": run.seconds, "wall_s": wall,
-                                      "seconds_per_step": per_step,
-                                      "seconds_to_50_tau": run.seconds if run.converged else
-                                      50 * float(np.max(run.tau)) * per_step,
-                                      "min_ess_bulk": doc["min_ess_bulk"], "ess_per_second": doc["ess_per_second"],
-                                      "acceptance": doc["runs"][0]["acceptance"]}
-            print(f"emcee {coords}: {out[f'emcee_{coords}']}", flush=True)
+            out[key] = {"steps": run.iterations, "converged": run.converged, "reason": run.reason,
+                        "tau": dict(zip(dens.coordinate_names, run.tau.tolist())),
+                        "tau_max": float(np.max(run.tau)), "seconds": run.seconds, "wall_s": wall,
+                        "seconds_per_step": per_step,
+                        "seconds_to_50_tau": run.seconds if run.converged else
+                        50 * float(np.max(run.tau)) * per_step,
+                        "min_ess_bulk": doc["min_ess_bulk"], "ess_per_second": doc["ess_per_second"],
+                        "acceptance": doc["runs"][0]["acceptance"]}
+            print(f"{key}: {out[key]}", flush=True)
 
         if not a.no_nuts:
             pc = PosteriorConfig(sampler="nuts", nuts=NutsConfig(chains=1, warmup=a.nuts_warmup,

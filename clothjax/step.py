@@ -271,8 +271,7 @@ def _newton_residual(cfg, dv, args, consts):
     f = element_terms(model, params, x_s, v_s, bend_hessian=False).f
     smooth = smooth_colliders(model.colliders)
     if smooth:
-        f = f + contact_terms(smooth, model.mesh.vertex_area.astype(x.dtype), model.contact_thickness.astype(x.dtype),
-                              x_s, v_s).f
+        f = f + contact_terms(*_contact_args(model, smooth, x_s, v_s, None, None)[:5]).f
     m = vertex_masses(model.mesh, params).astype(x.dtype)
     return (m[:, None] * (dv.T - lin.m_term) - lin.gamma * f).T
 

@@ -174,29 +174,36 @@ class InitialStateConfig(_Frozen):
     strain_weight: float = Field(default=0.0, ge=0.0)
 
 
-class SimulationConfig(_Frozen):
-    """``simulation``: ``dt`` (s) and ``substeps`` per captured frame interval (``auto``:
-    interval / dt, which must be whole), and the solver (:class:`clothjax.SolverConfig`);
+class SolverKeys(_Frozen):
+    """The :class:`clothjax.SolverConfig` fields a YAML section may set, under the same names;
     ``newton_iterations`` > 0 converges each implicit step (BDF2 and midpoint then reach
     second order with the projected Jacobian), to ``newton_tol`` (default: the simulator's)."""
 
-    dt: PositiveFloat = 5e-3
-    substeps: PositiveInt | Literal["auto"] = "auto"
     integrator: Literal["backward_euler", "bdf2", "midpoint"] = "backward_euler"
     jacobian: Literal["exact", "projected"] = "projected"
     cg_tol: float = Field(default=1e-6, gt=0, lt=1)
-    derivative_cg_tol: float = Field(default=1e-7, gt=0, lt=1)
-    cg_max_iter: PositiveInt = 1500
     newton_iterations: NonNegativeInt = 0
     newton_tol: float | None = Field(default=None, gt=0, lt=1)
 
     def solver(self) -> cj.SolverConfig:
         """The simulator's solver configuration of this section."""
+        import dataclasses
+
         import clothjax as cj
 
-        return cj.SolverConfig(integrator=self.integrator, jacobian=self.jacobian, cg_tol=self.cg_tol,
-                               derivative_cg_tol=self.derivative_cg_tol, cg_max_iter=self.cg_max_iter,
-                               newton_iterations=self.newton_iterations, newton_tol=self.newton_tol)
+        names = {f.name for f in dataclasses.fields(cj.SolverConfig)}
+        return cj.SolverConfig(**{k: getattr(self, k) for k in type(self).model_fields if k in names})
+
+
+class SimulationConfig(SolverKeys):
+    """``simulation``: ``dt`` (s) and ``substeps`` per captured frame interval (``auto``:
+    interval / dt, which must be whole), and the solver (:class:`SolverKeys`, plus the
+    derivative solves' ``derivative_cg_tol`` and ``cg_max_iter``)."""
+
+    dt: PositiveFloat = 5e-3
+    substeps: PositiveInt | Literal["auto"] = "auto"
+    derivative_cg_tol: float = Field(default=1e-7, gt=0, lt=1)
+    cg_max_iter: PositiveInt = 1500
 
 
 class ParameterConfig(_Frozen):
@@ -316,7 +323,7 @@ class PosteriorConfig(_Frozen):
     every key: ``fitting/README.md``, "Posteriors"). ``sampler`` emcee, nuts or both;
     ``prior`` log-uniform or uniform within each constant's ``bounds`` (required);
     ``parameterisation`` of emcee's coordinates (``log`` of the constants or their ``linear``
-    values); ``noise`` ``fixed`` (σ as configured), ``estimated`` (the fit's s²) or ``sampled``
+    values); ``moves``, emcee's proposals (:data:`fitting.posterior_emcee.MOVES`); ``noise`` ``fixed`` (σ as configured), ``estimated`` (the fit's s²) or ``sampled``
     (a scale s on every σ, log-uniform in ``noise_bounds``); the stopping rule: N > ``tau_factor``·τ
     with τ changed by < ``tau_rtol`` between checks every ``check_every`` steps, at most
     ``max_steps``; ``runs`` independent ensembles (R̂ across them); ``ensemble``: how one compiled
@@ -326,6 +333,7 @@ class PosteriorConfig(_Frozen):
     sampler: Literal["emcee", "nuts", "both"] = "emcee"
     prior: Literal["log_uniform", "uniform"] = "log_uniform"
     parameterisation: Literal["log", "linear"] = "log"
+    moves: Literal["stretch", "de"] = "stretch"
     noise: Literal["fixed", "estimated", "sampled"] = "fixed"
     noise_bounds: tuple[PositiveFloat, PositiveFloat] = (0.1, 10.0)
     walkers: PositiveInt = 32

@@ -148,7 +148,8 @@ def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConf
             out["compile_seconds"] = out["compile_seconds"] or compile_s
             res = run_emcee(lambda z: ensemble_log_prob(density, problem, z, post.ensemble), p0, path,
                             f"emcee_run{k}", max_steps=post.max_steps, check_every=post.check_every,
-                            tau_factor=post.tau_factor, tau_rtol=post.tau_rtol, seed=post.seed * 7919 + k,
+                            tau_factor=post.tau_factor, tau_rtol=post.tau_rtol, moves=post.moves,
+                            seed=post.seed * 7919 + k,
                             fingerprint=fingerprint, resume=resume, progress=progress, on_step=on_step,
                             label=f"emcee run {k + 1}/{post.runs}")
             out["emcee"].append(res)

@@ -1,7 +1,7 @@
 """emcee's affine-invariant ensemble sampler, run to a stopping rule and resumable.
 
-:func:`run_emcee` drives :class:`emcee.EnsembleSampler` (stretch move, ``vectorize=True``:
-each call evaluates a batch of walkers) with an :class:`emcee.backends.HDFBackend`, which
+:func:`run_emcee` drives :class:`emcee.EnsembleSampler` (``vectorize=True``: each call
+evaluates a batch of walkers; :data:`MOVES` names its proposals) with an :class:`emcee.backends.HDFBackend`, which
 writes every step's positions, log-probabilities and random state to one HDF5 group: a
 killed run continues from its last written step with ``resume=True`` and gives the chain an
 uninterrupted run would have. Every ``check_every`` steps the integrated autocorrelation
@@ -14,7 +14,7 @@ the acceptance fraction and the current τ.
 The ensemble's batches are cut to half the walkers (emcee proposes for one half at a time),
 so the log-probability is always called with one shape and compiles once.
 
-Being affine-invariant, the stretch move's efficiency does not change under any linear
+Being affine-invariant, either move's efficiency does not change under any linear
 change of coordinates: sampling (d, k) or (d + k·h, k) gives the same τ; only a nonlinear
 one (log against linear values) can.
 """
@@ -30,6 +30,20 @@ from typing import Callable
 import emcee
 import numpy as np
 from tqdm.auto import tqdm
+
+MOVES = ("stretch", "de")
+"""emcee's proposals: ``stretch`` (Goodman & Weare's stretch move, emcee's default) or ``de``
+(differential evolution, ter Braak & Vrugt: ``DEMove`` 80 % of steps and ``DESnookerMove``
+20 %, as emcee's documentation suggests for posteriors that are not close to Gaussian)."""
+
+
+def emcee_moves(name: str):
+    """The ``moves`` argument of :class:`emcee.EnsembleSampler` for a :data:`MOVES` name."""
+    if name == "stretch":
+        return emcee.moves.StretchMove()
+    if name == "de":
+        return [(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)]
+    raise ValueError(f"moves must be one of {MOVES}, got {name!r}")
 
 
 def stop_rule(iteration: int, tau, tau_previous, *, factor: float, rtol: float) -> bool:
@@ -116,11 +130,13 @@ def _read_attrs(backend) -> dict:
 
 def run_emcee(log_prob: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, path: Path, group: str, *,
               max_steps: int, check_every: int = 100, tau_factor: float = 50.0, tau_rtol: float = 0.01,
-              seed: int = 0, fingerprint: str = "", resume: bool = False, progress: bool = True,
+              moves: str = "stretch", seed: int = 0, fingerprint: str = "", resume: bool = False,
+              progress: bool = True,
               on_step: Callable[[int], None] | None = None, label: str = "emcee") -> EmceeResult:
     """Run (or resume) an ensemble from ``p0`` (W, D) in ``path``'s HDF5 group ``group``.
 
-    ``log_prob`` maps (B, D) → (B,) (B = W/2 after :func:`batched`). With ``resume``, a group
+    ``log_prob`` maps (B, D) → (B,) (B = W/2 after :func:`batched`); ``moves`` is a
+    :data:`MOVES` name. With ``resume``, a group
     of the same ``fingerprint`` continues from its last step (a finished one is only read);
     a different fingerprint raises ``ValueError``. Without it the group starts over.
     ``on_step(iteration)`` is called after every step (tests use it to kill a run)."""
@@ -146,7 +162,8 @@ def run_emcee(log_prob: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, path
         return _result(backend, history, bool(attrs["converged"]), str(attrs["reason"]), seconds)
 
     rng_state = np.random.RandomState(seed).get_state()
-    sampler = emcee.EnsembleSampler(W, D, batched(log_prob, W // 2), vectorize=True, backend=backend)
+    sampler = emcee.EnsembleSampler(W, D, batched(log_prob, W // 2), vectorize=True, backend=backend,
+                                    moves=emcee_moves(moves))
     if fresh:
         sampler.random_state = rng_state
         start = p0

@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt
+from pydantic import Field, PositiveFloat, PositiveInt
 
-from .config import ClothConfig, ConfigError, SceneConfig, Vec3, _Frozen, parse_config, read_yaml
+from .config import ClothConfig, ConfigError, SceneConfig, SolverKeys, Vec3, _Frozen, parse_config, read_yaml
 
 
 class PlacementConfig(_Frozen):
@@ -41,22 +41,12 @@ class PlacementConfig(_Frozen):
     v_axis: Vec3 = (0.0, 1.0, 0.0)
 
 
-class TruthSimulation(_Frozen):
-    """The truth's solver (:class:`clothjax.SolverConfig`'s fields of the same names)."""
+class TruthSimulation(SolverKeys):
+    """The truth's ``dt`` (s) and solver (:class:`~fitting.config.SolverKeys`), by default
+    tighter than a fit's."""
 
     dt: PositiveFloat = 1.25e-3
-    integrator: Literal["backward_euler", "bdf2", "midpoint"] = "backward_euler"
-    jacobian: Literal["exact", "projected"] = "projected"
     cg_tol: float = Field(default=1e-8, gt=0, lt=1)
-    newton_iterations: NonNegativeInt = 0
-    newton_tol: float | None = Field(default=None, gt=0, lt=1)
-
-    def solver(self):
-        """The simulator's solver configuration."""
-        import clothjax as cj
-
-        return cj.SolverConfig(integrator=self.integrator, jacobian=self.jacobian, cg_tol=self.cg_tol,
-                               newton_iterations=self.newton_iterations, newton_tol=self.newton_tol)
 
 
 class TruthFrames(_Frozen):

@@ -58,6 +58,16 @@ def test_emcee_stops_by_the_rule_and_samples_the_target(tmp_path):
     assert not capped.converged and capped.iterations == 300 and "max_steps" in capped.reason
 
 
+def test_differential_evolution_moves_sample_the_target(tmp_path):
+    res = run_emcee(gaussian, _p0(), tmp_path / "de.h5", "run", max_steps=20000, check_every=100, moves="de",
+                    progress=False)
+    assert res.converged
+    z = res.samples()
+    assert np.allclose(np.cov(z.T), COV, atol=0.15) and np.allclose(z.mean(0), 0.0, atol=0.15)
+    with pytest.raises(ValueError, match="moves must be one of"):
+        run_emcee(gaussian, _p0(), tmp_path / "bad.h5", "run", max_steps=10, moves="walk", progress=False)
+
+
 def test_killed_run_resumes_where_it_stopped(tmp_path):
     kw = dict(max_steps=400, check_every=100, progress=False, fingerprint="a")
     whole = run_emcee(gaussian, _p0(), tmp_path / "whole.h5", "run", **kw)

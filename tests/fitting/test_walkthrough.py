@@ -4,15 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-
 import jupytext
 from nbclient import NotebookClient
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.slow   # executes the whole notebook in a kernel: make test-slow
 def test_walkthrough_notebook_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("WALKTHROUGH_QUICK", "1")
     monkeypatch.setenv("WALKTHROUGH_OUT", str(tmp_path))
