@@ -171,6 +171,14 @@ def rectify_images(rect: Rectification, img_ref, img_other) -> tuple[np.ndarray,
 # disparity
 # ----------------------------------------------------------------------------------------------
 
+# cv2.StereoBM writes a sub-pixel disparity as floor((256 D + delta + 15) / 16) sixteenths of a
+# pixel (D the integer disparity, delta its equiangular-fit offset in 1/256 px): the next
+# sixteenth up, on average 15/32 of a sixteenth above the estimate. compute_disparity subtracts
+# that mean, BM_ROUNDING_BIAS = 15/512 px; left in, it made every "sad" disparity ~0.03 px too
+# large, every depth ~0.05 % too short at 60 px of disparity, and the captured cloth as much
+# smaller than the true one.
+BM_ROUNDING_BIAS = 15.0 / 512.0
+
 
 def compute_disparity(
     rect_ref_img,
@@ -199,7 +207,8 @@ def compute_disparity(
     ref_is_left: pass ``rect.ref_is_left``. When the reference is the right camera both images
         are mirrored so that OpenCV's left-image convention applies, then the result is mirrored back.
     integer: round to whole pixels as the thesis' SAD system did (§4: "most disparity maps are only
-        computed to integer precision"); ``False`` keeps OpenCV's 1/16-pixel estimate.
+        computed to integer precision"); ``False`` keeps OpenCV's 1/16-pixel estimate ("sad":
+        less ``BM_ROUNDING_BIAS``, the mean of StereoBM's rounding up to a sixteenth).
     uniqueness_ratio, texture_threshold, speckle_window, speckle_range: OpenCV validity filters
         ("conservative settings yielded a sparse but reliable disparity map", §6).
         ``texture_threshold`` only applies to "sad".
@@ -250,6 +259,8 @@ def compute_disparity(
     matcher.setSpeckleRange(int(speckle_range))
     raw = matcher.compute(a, b)  # int16, 16 * disparity; invalid = 16 * (min_disparity - 1)
     disp = raw.astype(np.float32) / 16.0
+    if method == "sad":
+        disp -= np.float32(BM_ROUNDING_BIAS)
     disp[raw < 16 * min_disparity] = np.nan
     disp = disp[:, pad:]
     if integer:

@@ -189,3 +189,26 @@ def test_bad_inputs_raise_clear_errors():
         disparity_to_points(np.zeros((H, W - 1)), rect)
     with pytest.raises(ValueError, match="X_world"):
         rectify_points_to_pixels(rect, np.zeros((4, 2)))
+
+
+
+def test_sad_disparity_is_unbiased(texture):
+    """StereoBM rounds its sub-pixel disparity up to the next sixteenth (+0.029 px on average);
+    compute_disparity takes that off, so the mean signed error on the plane is ~0, 1/16-pixel
+    and whole-pixel alike (0.03 px shrinks every depth by 0.05 % at 60 px). Each orientation
+    keeps a residual of about +-0.01 px of its own; their mean is within 0.005 px (0.027 px with
+    the rounding left in)."""
+    for integer in (False, True):
+        means = []
+        for baseline in (0.1, -0.1):
+            rig = make_rig(baseline)
+            rect = rectify(rig)
+            r0, r1 = rectify_images(rect, render_plane(rig.cameras[0], texture),
+                                    render_plane(rig.cameras[1], texture))
+            truth, _ = analytic_disparity(rect)
+            d = compute_disparity(r0, r1, num_disparities=48, ref_is_left=rect.ref_is_left,
+                                  integer=integer).astype(np.float64)
+            err = (d - truth)[np.isfinite(d)]
+            means.append(np.mean(err[np.abs(err) < 1.5]))   # the few wrong matches decide no bias
+        assert max(abs(m) for m in means) < 0.015, (integer, means)
+        assert abs(np.mean(means)) < 0.005, (integer, means)
