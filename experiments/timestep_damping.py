@@ -52,7 +52,7 @@ FULL = {"scenes": ["swing", "corner_lift"], "size": 0.4, "patches": 8, "frames":
         "hs_ms": [1, 2, 5, 10, 20, 40], "integrators": ["backward_euler", "bdf2", "midpoint"],
         "truth_dt": 5e-4, "truth_solver": {"jacobian": "projected", "cg_tol": 1e-10, "newton_iterations": 20,
                                            "newton_tol": 1e-8},
-        "newton_iterations": 20, "features_per_frame": 100, "noise_mm": 1.0, "max_steps": 20,
+        "newton_iterations": 60, "features_per_frame": 100, "noise_mm": 1.0, "max_steps": 60,
         "posterior_hs_ms": [20, 40], "posterior": {"walkers": 16, "max_steps": 1000, "check_every": 100,
                                                    "tau_factor": 50.0, "tau_rtol": 0.01},
         "sbc": {"replicates": 20}}
@@ -250,7 +250,9 @@ def main(argv=None) -> dict:
                     **jobs_kw)
 
     def fitted(s, i, h):
-        return fits.get(f"fit_{s}_{i}_{h}ms")
+        """The fit at (scene, integrator, h), or None where it is missing or its simulation failed."""
+        f = fits.get(f"fit_{s}_{i}_{h}ms")
+        return f if f is not None and f.get("rollout_ok", True) else None
 
     slopes = {s: {i: slope_table(fits, s, i, cfg, constants) for i in cfg["integrators"]} for s in cfg["scenes"]}
 
@@ -305,6 +307,7 @@ def main(argv=None) -> dict:
                                                           for lv, d in c.items() if lv != "rank_fraction"}
                                                       for m, c in calib.items()},
            "calibration_settings": sb, "calibration_replicates": len(reps),
+           "simulation_failed": sorted(k for k, v in fits.items() if not v.get("rollout_ok", True)),
            "job_failures": sorted(p.name for p in work.rglob("*.error.txt"))}
     return C.finish(out, res, args, observations)
 
@@ -351,16 +354,18 @@ def slope_table(fits: dict, scene: str, integrator: str, cfg: dict, truth: dict)
     each fit's value against the prediction."""
     out = {}
     for name in ("d_stretch", "d_shear", "d_bend", "k_drag"):
-        rows = [(h, f["values"][name], f["values"][name] * f["se_log"][name], f["se_log"][name]) for h in cfg["hs_ms"]
-                if (f := fits.get(f"fit_{scene}_{integrator}_{h}ms")) is not None]
+        rows = [(h, f["values"][name], f["values"][name] * f["se_log"][name], f["se_log"][name], f["converged"])
+                for h in cfg["hs_ms"]
+                if (f := fits.get(f"fit_{scene}_{integrator}_{h}ms")) is not None and f.get("rollout_ok", True)]
         pred_slope = (predicted(name, 1.0, truth, cfg) - truth[name]) / 1e-3
         entry = {"predicted_slope": pred_slope,
                  "points": [{"h_ms": h, "value": v, "se": se, "interval_95": [v * math.exp(-1.96 * sl),
                                                                               v * math.exp(1.96 * sl)],
                              "predicted": predicted(name, h, truth, cfg), "relative_bias": v / truth[name] - 1,
-                             "predicted_relative_bias": predicted(name, h, truth, cfg) / truth[name] - 1}
-                            for h, v, se, sl in rows]}
-        small = [(h * 1e-3, v, se) for h, v, se, _ in rows if h <= 10]
+                             "predicted_relative_bias": predicted(name, h, truth, cfg) / truth[name] - 1,
+                             "converged": conv}
+                            for h, v, se, sl, conv in rows]}
+        small = [(h * 1e-3, v, se) for h, v, se, _, conv in rows if h <= 10 and conv]
         if len(small) >= 2:
             hh, vv, ss = map(np.asarray, zip(*small))
             w = 1 / np.maximum(ss, 1e-30) ** 2
@@ -517,7 +522,7 @@ def observations(r: dict) -> str:
                 e = tab[name]
                 pts = {q["h_ms"]: q for q in e["points"]}
                 cells = " | ".join(f"{f3(100 * pts[h]['relative_bias'], 2)} ({f3(100 * pts[h]['predicted_relative_bias'], 2)})"
-                                   if h in pts else "—" for h in cfg["hs_ms"])
+                                   + ("" if pts[h]["converged"] else "*") if h in pts else "—" for h in cfg["hs_ms"])
                 rows.append(f"| {integ} | {name} | {cells} | {f3(e.get('slope'))} ± {f3(e.get('slope_se'))} | "
                             f"{f3(e['predicted_slope'])} | {f3(e.get('slope_over_predicted'))} |")
         head = " | ".join(f"{h} ms" for h in cfg["hs_ms"])
@@ -559,8 +564,10 @@ for the three B&W terms; for k_drag, k_drag − ρω²h/q with ω² = 3g/(2L) = 
 ## Recovered damping against h
 
 {chr(10).join(lines)}
-![swing](damping_vs_h_swing.png)
+\\* the fit stopped at its step cap (max_steps {cfg['max_steps']}), not converged; left out of the slope.
+— its simulation failed at the truth's constants (left out): {', '.join(r['simulation_failed']) or 'none'}.
 
+{chr(10).join(f"![{s}](damping_vs_h_{s}.png){chr(10)}" for s in r["slopes"])}
 ## The ridge
 
 {post or 'no posterior run'}
@@ -571,8 +578,7 @@ for the three B&W terms; for k_drag, k_drag − ρω²h/q with ω² = 3g/(2L) = 
 
 {chr(10).join(tlines)}
 
-![transfer](transfer_swing.png)
-
+{chr(10).join(f"![transfer, {s}](transfer_{s}.png){chr(10)}" for s in r["transfer"])}
 ## Calibration ({r['calibration_replicates']} replicates, {r['calibration_settings']['patches']} patches,
 {r['calibration_settings']['frames'] - 1} fitted frames, prior log-uniform within ×/÷{r['calibration_settings']['prior_factor']} of Table 3.1)
 

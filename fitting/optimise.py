@@ -41,7 +41,7 @@ from tqdm.auto import tqdm
 from clothjax.export import atomic_output
 
 from .config import OptimiserConfig
-from .problem import FreeParameters, Problem
+from .problem import FAILED_RESIDUAL, FreeParameters, Problem
 
 
 def windows_for(spec, n_fitted: int) -> list[int]:
@@ -78,7 +78,8 @@ class StageResult:
     code: str = "running"
 
 
-RESULT_CODES = ("running", "converged", "max_steps", "stalled", "solver_error", "nothing_to_fit")
+RESULT_CODES = ("running", "converged", "max_steps", "stalled", "solver_error", "simulation_failed",
+                "nothing_to_fit")
 
 
 @dataclass
@@ -382,6 +383,11 @@ def _run_stage(stepper, problem, free, cfg, run, stage, g, y, state, w, checkpoi
         elif since >= cfg.stall_steps:
             stage.reason = f"no accepted step in {cfg.stall_steps} tries: not converged"
             stage.code = "stalled"
+        if stage.code != "running" and _simulation_failed(problem, stage.loss):
+            stage.reason = ("the simulation fails at these constants (every residual is FAILED_RESIDUAL, so the "
+                            "optimiser has no gradient): a solve broke down or, with newton_iterations, a step did not "
+                            "converge; try a smaller dt, more newton_iterations or another start: not converged")
+            stage.code = "simulation_failed"
         stage.converged = stage.code == "converged"
         if stage.code != "running" and stepper.method == "levenberg_marquardt":
             J, rollout = state.aux
@@ -394,6 +400,11 @@ def _run_stage(stepper, problem, free, cfg, run, stage, g, y, state, w, checkpoi
         bar.update(1)
     bar.close()
     return y
+
+
+def _simulation_failed(problem: Problem, loss: float) -> bool:
+    """Whether ``loss`` is a failed rollout's: ½·N·FAILED_RESIDUAL² (:mod:`fitting.problem`)."""
+    return loss >= 0.5 * problem.n_residuals * FAILED_RESIDUAL ** 2 * (1 - 1e-9)
 
 
 def best_run(runs: list[FitRun]) -> FitRun:

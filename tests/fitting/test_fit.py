@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from fitting.config import load_config
-from fitting.optimise import Checkpoint, best_run, residuals_and_jacobian, run_fit
-from fitting.problem import _robust
+from fitting.optimise import Checkpoint, FitRun, StageResult, _run_stage, best_run, residuals_and_jacobian, run_fit
+from fitting.problem import FAILED_RESIDUAL, _robust
 from fitting.run import fit, main, prepare
 from fitting.uncertainty import gauss_newton
 
@@ -65,6 +65,31 @@ def test_all_constants_fixed_is_a_no_op(tmp_path, swing_capture):
     stages = doc["optimiser"]["starts"][0]["stages"]
     assert stages[0]["steps"] == 0 and doc["optimiser"]["history"] == []
     assert doc["residuals"]["features"]["rms_mm"] < 1e-3
+
+
+def test_a_fit_whose_simulation_fails_says_so_and_not_converged():
+    """A start where every rollout fails has residuals FAILED_RESIDUAL and no gradient, so the
+    optimiser's test is met at once; the stage must report the failure instead."""
+    from types import SimpleNamespace
+
+    n = 12
+    failed = 0.5 * n * FAILED_RESIDUAL ** 2
+
+    class Stepper:
+        method = "bfgs"
+
+        def step(self, y, state, problem, w):
+            return y, state, failed, True, True, y, 0
+
+    free = SimpleNamespace(names=["k_stretch"], values=lambda th: np.exp(th))
+    cfg = SimpleNamespace(max_steps=5, stall_steps=3)
+    run = FitRun(start=0, theta0=[0.0])
+    stage = StageResult(window=3, steps=0, accepted=0, theta=[0.0], loss=float("nan"), converged=False,
+                        reason="running")
+    run.stages.append(stage)
+    _run_stage(Stepper(), SimpleNamespace(n_residuals=n), free, cfg, run, stage, 0, jnp.zeros(1), None,
+               jnp.asarray(3), Checkpoint(None, ""), [run], progress=False, on_step=None, label="")
+    assert stage.code == "simulation_failed" and not stage.converged and "simulation fails" in stage.reason
 
 
 def test_recovers_seven_constants_from_three_times_off(tmp_path, swing_capture):
