@@ -42,8 +42,8 @@ the forward iteration's rate. Reverse mode solves Ĵᵀ λ = ȳ by the same iter
 symmetric, and Â⁻¹Ĵᵀ has Â⁻¹Ĵ's spectrum) as the transpose of ``lax.custom_linear_solve``.
 J's products are the linearisation of R, so they use the forces' own derivative rules
 (:mod:`clothjax.forces`, :mod:`clothjax.forces_vjp`), transposed by JAX in reverse mode. A
-derivative iteration that does not reach its tolerance within
-:data:`MAX_DERIVATIVE_ITERATIONS` gives NaN, so a derivative is never silently wrong. The
+derivative iteration that does not reach its tolerance within its cap (:func:`derivative_cap`)
+gives NaN, so a derivative is never silently wrong. The
 converged Δv* is named :data:`clothjax.mpcg.SOLUTION_NAME`, so that a rematerialising rollout
 keeps it instead of iterating again.
 
@@ -53,6 +53,7 @@ Vectors are ``(3, n_vert)`` component rows, as in :mod:`clothjax.mpcg`.
 from __future__ import annotations
 
 import functools
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -67,7 +68,19 @@ from .custom_transpose import is_symbolic_zero as _is_zero, partial_jvp
 from .mpcg import SOLUTION_NAME, FilteredSystem
 
 MAX_DERIVATIVE_ITERATIONS = 50
-"""Iterations of a tangent or cotangent solve before its derivative is NaN."""
+"""The least cap on the iterations of a tangent or cotangent solve (:func:`derivative_cap`)."""
+
+
+def derivative_cap(tol: float, max_iter: int, derivative_tol: float) -> int:
+    """Iterations a tangent or cotangent solve may take before its derivative is NaN.
+
+    The derivative iteration contracts at the forward iteration's rate ρ. A forward solve that
+    met ``tol`` within ``max_iter`` corrections from a start with relative residual ≤ 1 has
+    ρ ≤ tol^(1/max_iter), so ``derivative_tol`` takes at most
+    max_iter·log(derivative_tol)/log(tol) iterations from zero; the cap is that, and at least
+    :data:`MAX_DERIVATIVE_ITERATIONS`."""
+    ratio = math.log(derivative_tol) / math.log(tol) if 0 < tol < 1 and 0 < derivative_tol < 1 else 1.0
+    return max(MAX_DERIVATIVE_ITERATIONS, math.ceil(max_iter * ratio))
 
 
 class NewtonInfo(NamedTuple):
@@ -109,14 +122,15 @@ def newton_solve(residual, matrix, dv0, z, args, consts, scales, *, tol: float, 
         cg_tol, cg_max_iter: each MPCG solve's tolerance and iteration cap.
         derivative_tol: relative tolerance of the tangent and cotangent solves.
     """
-    options = (float(tol), int(max_iter), float(cg_tol), int(cg_max_iter), float(derivative_tol))
+    options = (float(tol), int(max_iter), float(cg_tol), int(cg_max_iter), float(derivative_tol),
+               derivative_cap(float(tol), int(max_iter), float(derivative_tol)))
     sg = lax.stop_gradient
     return _newton(residual, matrix, options, sg(dv0), z, args, sg(consts), sg(scales))
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _newton(residual, matrix, options, dv0, z, args, consts, scales):
-    tol, max_iter, cg_tol, cg_max_iter, _ = options
+    tol, max_iter, cg_tol, cg_max_iter, *_ = options
     # Every residual is measured in the first matrix's preconditioner norm: one fixed norm.
     system0 = matrix(dv0, args, consts)
     ref = functools.reduce(jnp.maximum, [system0.norm2(system0.filter(s)) for s in scales])
@@ -143,10 +157,10 @@ def _newton(residual, matrix, options, dv0, z, args, consts, scales):
                           cg_residual=cg_res, cg_converged=cg_ok)
 
 
-def _richardson(system: FilteredSystem, op, b, *, tol, cg_tol, cg_max_iter):
+def _richardson(system: FilteredSystem, op, b, *, tol, cg_tol, cg_max_iter, max_iter):
     """y with op(y) = b to ``tol`` relative to b in the preconditioner's norm, by
-    y ← y + Â⁻¹(b − op(y)) from 0; NaN where it does not get there within
-    :data:`MAX_DERIVATIVE_ITERATIONS`. ``b`` is scaled by its largest entry first (tiny
+    y ← y + Â⁻¹(b − op(y)) from 0; NaN where it does not get there within ``max_iter``
+    iterations. ``b`` is scaled by its largest entry first (tiny
     tangents cannot underflow the norms)."""
     scale = jnp.max(jnp.abs(b))
     safe = jnp.where(scale > 0, scale, 1.0)
@@ -155,7 +169,7 @@ def _richardson(system: FilteredSystem, op, b, *, tol, cg_tol, cg_max_iter):
 
     def cond(c):
         _, _, d, k = c
-        return (k < MAX_DERIVATIVE_ITERATIONS) & (d > tol**2 * d0)
+        return (k < max_iter) & (d > tol**2 * d0)
 
     def body(c):
         y, r, _, k = c
@@ -175,7 +189,7 @@ def _newton_jvp(residual, matrix, options, primals, tangents):
     dv, info = _newton(residual, matrix, options, *primals)
     # Named so that a rematerialising caller can keep Δv* instead of iterating again.
     dv = checkpoint_name(dv, SOLUTION_NAME)
-    _, _, cg_tol, cg_max_iter, derivative_tol = options
+    _, _, cg_tol, cg_max_iter, derivative_tol, derivative_max_iter = options
     # The statistics are piecewise constant: zero tangents (float0 for the integer and boolean ones).
     zero_info = NewtonInfo(*(jnp.zeros_like(a) if jnp.issubdtype(a.dtype, jnp.inexact)
                              else np.zeros(a.shape, jax.dtypes.float0) for a in info))
@@ -191,6 +205,7 @@ def _newton_jvp(residual, matrix, options, primals, tangents):
         Sy = vec3.matvec(system.S9, y)
         return system.filter(jac(Sy)) + (y - Sy)
 
-    solve = partial(_richardson, system, tol=derivative_tol, cg_tol=cg_tol, cg_max_iter=cg_max_iter)
+    solve = partial(_richardson, system, tol=derivative_tol, cg_tol=cg_tol, cg_max_iter=cg_max_iter,
+                    max_iter=derivative_max_iter)
     y = lax.custom_linear_solve(op, -system.filter(dR), solve, solve)
     return (dv, info), (y if _is_zero(dz) else dz + y, zero_info)

@@ -23,7 +23,8 @@
 # 5. Transfer: constants fitted at h1 simulated at h2, trajectory RMS against the truth; then
 #    the remedy d + k·h1 − k·h2, and the low-dissipation integrator.
 # 6. Calibration: simulation-based calibration of the Laplace intervals and of emcee on a
-#    tiny problem (:mod:`fitting.sbc`).
+#    tiny problem (:mod:`fitting.sbc`), with the fitter's own initial state placed from frame
+#    0's data and with the truth's (frame 0's noisy features left out).
 #
 # The fits, transfers, posteriors and calibration replicates are independent jobs run
 # through dask.distributed (:mod:`fitting.jobs`; a LocalCluster here, ``--scheduler`` for a
@@ -55,7 +56,7 @@ FULL = {"scenes": ["swing", "corner_lift"], "size": 0.4, "patches": 8, "frames":
         "newton_iterations": 60, "features_per_frame": 100, "noise_mm": 1.0, "max_steps": 60,
         "posterior_hs_ms": [20, 40], "posterior": {"walkers": 16, "max_steps": 1000, "check_every": 100,
                                                    "tau_factor": 50.0, "tau_rtol": 0.01},
-        "sbc": {"replicates": 20}}
+        "sbc": {"replicates": 20, "starts": ["placed", "exact"]}}
 QUICK = {"scenes": ["swing"], "size": 0.4, "patches": 3, "frames": 5, "fps": 25.0, "hs_ms": [20, 40],
          "integrators": ["backward_euler"], "truth_dt": 5e-3,
          # the linearised truth: the quick mode checks that the study runs, not the truth's order
@@ -63,7 +64,7 @@ QUICK = {"scenes": ["swing"], "size": 0.4, "patches": 3, "frames": 5, "fps": 25.
          "max_steps": 8, "posterior_hs_ms": [40],
          "posterior": {"walkers": 16, "max_steps": 60, "check_every": 20, "tau_factor": 50.0, "tau_rtol": 0.01},
          # the replicates' problem has the sweep's shapes and solver settings, so they share its compilations
-         "sbc": {"replicates": 2, "patches": [3, 3], "frames": 5, "fps": 25.0, "dt": 0.02, "features_per_frame": 30,
+         "sbc": {"replicates": 1, "starts": ["placed", "exact"], "patches": [3, 3], "frames": 5, "fps": 25.0, "dt": 0.02, "features_per_frame": 30,
                  "optimiser": {"windows": "all", "max_steps": 8}, "one_step_frames": 8,
                  "emcee": {"max_steps": 40, "check_every": 20}}}
 
@@ -143,13 +144,16 @@ def fit_job(folder: str, scene: str, h_ms: float, integrator: str, cfg: dict) ->
     best = best_run(run_fit(problem, free, fc.fit.optimiser, windows, progress=False))
     r, J, rollout = best.final_eval
     J = np.asarray(J)
-    cov = np.linalg.pinv(J.T @ J, hermitian=True)
+    # a Jacobian with NaN (a tangent solve that failed where the rollout did not) has no
+    # Laplace covariance: its standard errors are NaN and the fit is left out of the slopes
+    jac_ok = bool(np.all(np.isfinite(J)))
+    cov = np.linalg.pinv(J.T @ J, hermitian=True) if jac_ok else np.full((J.shape[1],) * 2, np.nan)
     vals = free.values(np.asarray(best.final.theta))
     return {"scene": scene, "h_ms": h_ms, "integrator": integrator, "values": dict(zip(free.names, vals.tolist())),
             "se_log": dict(zip(free.names, np.sqrt(np.diag(cov)).tolist())), "cov_log": cov.tolist(),
             "theta": list(map(float, best.final.theta)), "loss": float(best.final.loss),
             "n_residuals": int(problem.n_residuals), "converged": bool(best.final.converged),
-            "reason": best.final.reason, "rollout_ok": bool(int(rollout.result) == 0)}
+            "reason": best.final.reason, "rollout_ok": bool(int(rollout.result) == 0), "jacobian_finite": jac_ok}
 
 
 def transfer_job(folder: str, scene: str, integrator: str, sets: dict, cfg: dict) -> dict:
@@ -250,9 +254,10 @@ def main(argv=None) -> dict:
                     **jobs_kw)
 
     def fitted(s, i, h):
-        """The fit at (scene, integrator, h), or None where it is missing or its simulation failed."""
+        """The fit at (scene, integrator, h), or None where it is missing, its simulation failed
+        or its Jacobian was not finite (no fit and no error bars)."""
         f = fits.get(f"fit_{s}_{i}_{h}ms")
-        return f if f is not None and f.get("rollout_ok", True) else None
+        return f if f is not None and f.get("rollout_ok", True) and f.get("jacobian_finite", True) else None
 
     slopes = {s: {i: slope_table(fits, s, i, cfg, constants) for i in cfg["integrators"]} for s in cfg["scenes"]}
 
@@ -283,18 +288,22 @@ def main(argv=None) -> dict:
     posts = run_jobs(posterior_job, pjobs, work / "posteriors", **jobs_kw)
 
     # 6. calibration
-    sb = sbc.settings(**{k: v for k, v in cfg["sbc"].items() if k != "replicates"})
-    sjobs = {f"sbc_{k:03d}": {"index": k, "s": sb} for k in range(cfg["sbc"]["replicates"])}
+    # (placed: the fitter's own initial state from frame 0's data; exact: the truth's)
+    sb = sbc.settings(**{k: v for k, v in cfg["sbc"].items() if k not in ("replicates", "starts")})
+    sjobs = {f"sbc_{'' if st == 'placed' else st + '_'}{k:03d}": {"index": k, "s": {**sb, "start": st}}
+             for st in cfg["sbc"]["starts"] for k in range(cfg["sbc"]["replicates"])}
     reps = run_jobs(sbc.replicate, sjobs, work / "sbc", **jobs_kw)
-    calib = sbc.coverage(list(reps.values())) if reps else None
+    by_start = {st: [r for n, r in reps.items() if n.startswith("sbc_exact_") == (st == "exact")]
+                for st in cfg["sbc"]["starts"]}
+    calib = {st: sbc.coverage(rs) for st, rs in by_start.items() if rs}
 
     # %% figures
     for s in cfg["scenes"]:
         plot_damping(out / f"damping_vs_h_{s}.png", fits, s, cfg, constants, slopes[s])
         plot_transfer(out / f"transfer_{s}.png", matrices[s], cfg, s)
     plot_ridge(out / "ridge.png", fits, posts, s0, cfg, constants, slopes[s0]["backward_euler"])
-    if calib is not None:
-        plot_calibration(out / "calibration.png", calib, reps)
+    for st, c in calib.items():
+        plot_calibration(out / ("calibration.png" if st == "placed" else f"calibration_{st}.png"), c, by_start[st], st)
 
     # %% numbers
     res = {"config": cfg, "truth": constants,
@@ -303,11 +312,13 @@ def main(argv=None) -> dict:
            "slopes": slopes, "transfer": matrices,
            "posteriors": {k: {kk: vv for kk, vv in v.items() if kk != "values"} | {"summary": post_summary(v)}
                           for k, v in posts.items()},
-           "calibration": None if calib is None else {m: {lv: {kk: vv for kk, vv in d.items()}
-                                                          for lv, d in c.items() if lv != "rank_fraction"}
-                                                      for m, c in calib.items()},
-           "calibration_settings": sb, "calibration_replicates": len(reps),
+           "calibration": {st: {m: {lv: d for lv, d in c.items() if lv != "rank_fraction"} for m, c in cs.items()}
+                           for st, cs in calib.items()},
+           "calibration_settings": sb, "calibration_replicates": {st: len(rs) for st, rs in by_start.items()},
+           "calibration_z": {st: sbc_z(rs) for st, rs in by_start.items() if rs},
            "simulation_failed": sorted(k for k, v in fits.items() if not v.get("rollout_ok", True)),
+           "derivative_failed": sorted(k for k, v in fits.items()
+                                       if v.get("rollout_ok", True) and not v.get("jacobian_finite", True)),
            "job_failures": sorted(p.name for p in work.rglob("*.error.txt"))}
     return C.finish(out, res, args, observations)
 
@@ -356,7 +367,8 @@ def slope_table(fits: dict, scene: str, integrator: str, cfg: dict, truth: dict)
     for name in ("d_stretch", "d_shear", "d_bend", "k_drag"):
         rows = [(h, f["values"][name], f["values"][name] * f["se_log"][name], f["se_log"][name], f["converged"])
                 for h in cfg["hs_ms"]
-                if (f := fits.get(f"fit_{scene}_{integrator}_{h}ms")) is not None and f.get("rollout_ok", True)]
+                if (f := fits.get(f"fit_{scene}_{integrator}_{h}ms")) is not None and f.get("rollout_ok", True)
+                and f.get("jacobian_finite", True)]
         pred_slope = (predicted(name, 1.0, truth, cfg) - truth[name]) / 1e-3
         entry = {"predicted_slope": pred_slope,
                  "points": [{"h_ms": h, "value": v, "se": se, "interval_95": [v * math.exp(-1.96 * sl),
@@ -365,7 +377,7 @@ def slope_table(fits: dict, scene: str, integrator: str, cfg: dict, truth: dict)
                              "predicted_relative_bias": predicted(name, h, truth, cfg) / truth[name] - 1,
                              "converged": conv}
                             for h, v, se, sl, conv in rows]}
-        small = [(h * 1e-3, v, se) for h, v, se, _, conv in rows if h <= 10 and conv]
+        small = [(h * 1e-3, v, se) for h, v, se, _, conv in rows if h <= 10 and conv and math.isfinite(se)]
         if len(small) >= 2:
             hh, vv, ss = map(np.asarray, zip(*small))
             w = 1 / np.maximum(ss, 1e-30) ** 2
@@ -416,15 +428,18 @@ def plot_damping(path, fits, scene, cfg, truth, slopes):
             pts = tab[name]["points"]
             if pts:
                 v = np.array([q["value"] for q in pts])
-                iv = np.array([q["interval_95"] for q in pts])
+                # intervals clipped to the fit's bounds (truth ×/÷ 100): an undetermined constant's
+                # Laplace interval spans decades
+                iv = np.clip(np.array([q["interval_95"] for q in pts], float), truth[name] / 100, truth[name] * 100)
                 ax.errorbar([q["h_ms"] for q in pts], v, yerr=[v - iv[:, 0], iv[:, 1] - v],
                             fmt=MARK.get(integ, "o") + "-", ms=4, lw=1, capsize=2, label=integ)
         ax.set_xscale("log")
+        ax.set_yscale("log")
         ax.set_xlabel("fit step h (ms)")
         ax.set_title(name)
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"{scene}: recovered damping constants vs the fit's timestep (95 % error bars)")
+    fig.suptitle(f"{scene}: recovered damping constants vs the fit's timestep (95 % error bars, clipped to the bounds)")
     fig.tight_layout()
     C.savefig(fig, path)
 
@@ -436,9 +451,9 @@ def plot_ridge(path, fits, posts, scene, cfg, truth, slopes):
         h = np.array([q["h_ms"] for q in pts])
         if len(h):
             v = np.array([q["value"] for q in pts])
-            iv = np.array([q["interval_95"] for q in pts])
+            iv = np.clip(np.array([q["interval_95"] for q in pts], float), truth[name] / 100, truth[name] * 100)
             ax.errorbar(h, v, yerr=[v - iv[:, 0], iv[:, 1] - v], fmt="o", ms=3, capsize=2,
-                        label="fit, 95 % Laplace interval")
+                        label="fit, 95 % Laplace interval (clipped to the bounds)")
         for p in posts.values():
             v = np.asarray(p["values"])[:, p["names"].index(name)]
             parts = ax.violinplot([v], positions=[p["h_ms"]], widths=0.25 * p["h_ms"], showextrema=False)
@@ -447,7 +462,8 @@ def plot_ridge(path, fits, posts, scene, cfg, truth, slopes):
         grid = np.linspace(0, max(cfg["hs_ms"]), 50)
         ax.plot(grid, [predicted(name, g, truth, cfg) for g in grid], "k--", lw=1, label="slope −k (predicted)")
         if "slope" in slopes[name]:
-            ax.plot(grid, slopes[name]["intercept"] + slopes[name]["slope"] * grid * 1e-3, "C1-", lw=1,
+            g10 = np.linspace(0, 10, 20)
+            ax.plot(g10, slopes[name]["intercept"] + slopes[name]["slope"] * g10 * 1e-3, "C1-", lw=1,
                     label=f"measured slope (h ≤ 10 ms): {slopes[name]['slope']:.3g}/s")
         ax.set_xlabel("h (ms)")
         ax.set_title(f"{name} (predicted slope {slopes[name]['predicted_slope']:.3g}/s)", fontsize=9)
@@ -483,7 +499,16 @@ def plot_transfer(path, mats, cfg, scene):
     C.savefig(fig, path)
 
 
-def plot_calibration(path, calib, reps):
+def sbc_z(reps: list[dict]) -> dict:
+    """Per constant, the RMS over replicates of (fit − truth)/SE in log space (1 when the
+    Laplace error bars are right)."""
+    names = list(reps[0]["truth"])
+    z = np.array([[(math.log(r["fit"][k]) - math.log(r["truth"][k])) / sd for k, sd in zip(names, r["laplace_sd_log"])]
+                  for r in reps])
+    return dict(zip(names, np.sqrt(np.mean(z ** 2, axis=0)).tolist()))
+
+
+def plot_calibration(path, calib, reps, start="placed"):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     ax = axes[0]
     for j, m in enumerate(("laplace", "mcmc")):
@@ -496,7 +521,7 @@ def plot_calibration(path, calib, reps):
     ax.set_xticks([0.5, 3.5], ["50 % intervals", "90 % intervals"])
     ax.set_ylabel("coverage (%)")
     ax.legend(fontsize=8)
-    ax.set_title(f"{len(reps)} replicates × 7 constants")
+    ax.set_title(f"{len(reps)} replicates × 7 constants, {start} initial state")
     ax = axes[1]
     for j, m in enumerate(("laplace", "mcmc")):
         ranks = np.asarray(calib[m]["rank_fraction"]).ravel()
@@ -540,11 +565,21 @@ def observations(r: dict) -> str:
                      f"{'met' if p['converged'] else 'NOT met'}, acceptance {f3(p['acceptance'])}; medians "
                      + ", ".join(f"{n} {f3(q['q50'])}" for n, q in p["summary"].items() if n in DAMPING)
                      for k, p in r["posteriors"].items())
-    cal = r["calibration"]
-    cal_txt = "not run" if cal is None else "\n".join(
-        f"* {m}: 50 % intervals cover {f3(100 * c['50']['pooled'])} % ± {f3(100 * c['50']['se'])}, 90 % intervals "
-        f"{f3(100 * c['90']['pooled'])} % ± {f3(100 * c['90']['se'])} (over {c['90']['trials']} constant-replicates)"
-        for m, c in cal.items())
+    start_words = {"placed": "the initial state placed by the fitter from frame 0's noise-free dense map and its "
+                             "noisy features, as on a real capture",
+                   "exact": "frame 0's features dropped, so that the placed initial state is the truth's"}
+    cal_parts = []
+    for st, cs in r["calibration"].items():
+        rows = "\n".join(
+            f"* {m}: 50 % intervals cover {f3(100 * c['50']['pooled'])} % ± {f3(100 * c['50']['se'])}, 90 % intervals "
+            f"{f3(100 * c['90']['pooled'])} % ± {f3(100 * c['90']['se'])} (over {c['90']['trials']} constant-replicates)"
+            for m, c in cs.items())
+        z = r["calibration_z"][st]
+        png = "calibration.png" if st == "placed" else f"calibration_{st}.png"
+        cal_parts.append(f"**{st}** ({r['calibration_replicates'][st]} replicates; {start_words.get(st, st)}):\n\n{rows}\n"
+                         f"* RMS of (fit − truth)/SE per constant (1 when the Laplace error bars are right): "
+                         + ", ".join(f"{n} {f3(v)}" for n, v in z.items()) + f"\n\n![calibration, {st}]({png})\n")
+    cal_txt = "\n".join(cal_parts) or "not run"
     return f"""# Timestep and damping — observations
 
 **Thesis (ch. 7):** "cloth behaviour in Baraff and Witkin's simulator is highly dependent on the choice
@@ -565,7 +600,8 @@ for the three B&W terms; for k_drag, k_drag − ρω²h/q with ω² = 3g/(2L) = 
 
 {chr(10).join(lines)}
 \\* the fit stopped at its step cap (max_steps {cfg['max_steps']}), not converged; left out of the slope.
-— its simulation failed at the truth's constants (left out): {', '.join(r['simulation_failed']) or 'none'}.
+— its simulation failed at the truth's constants (left out): {', '.join(r['simulation_failed']) or 'none'}; or
+its Jacobian was not finite (a derivative solve failed, so no fit; left out): {', '.join(r.get('derivative_failed', [])) or 'none'}.
 
 {chr(10).join(f"![{s}](damping_vs_h_{s}.png){chr(10)}" for s in r["slopes"])}
 ## The ridge
@@ -579,12 +615,10 @@ for the three B&W terms; for k_drag, k_drag − ρω²h/q with ω² = 3g/(2L) = 
 {chr(10).join(tlines)}
 
 {chr(10).join(f"![transfer, {s}](transfer_{s}.png){chr(10)}" for s in r["transfer"])}
-## Calibration ({r['calibration_replicates']} replicates, {r['calibration_settings']['patches']} patches,
-{r['calibration_settings']['frames'] - 1} fitted frames, prior log-uniform within ×/÷{r['calibration_settings']['prior_factor']} of Table 3.1)
+## Calibration ({r['calibration_settings']['patches']} patches, {r['calibration_settings']['frames'] - 1} fitted
+frames, prior log-uniform within ×/÷{r['calibration_settings']['prior_factor']} of Table 3.1)
 
 {cal_txt}
-
-![calibration](calibration.png)
 
 Failed jobs: {', '.join(r['job_failures']) or 'none'}.
 """

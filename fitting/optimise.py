@@ -79,7 +79,7 @@ class StageResult:
 
 
 RESULT_CODES = ("running", "converged", "max_steps", "stalled", "solver_error", "simulation_failed",
-                "nothing_to_fit")
+                "derivative_failed", "nothing_to_fit")
 
 
 @dataclass
@@ -388,10 +388,16 @@ def _run_stage(stepper, problem, free, cfg, run, stage, g, y, state, w, checkpoi
                             "optimiser has no gradient): a solve broke down or, with newton_iterations, a step did not "
                             "converge; try a smaller dt, more newton_iterations or another start: not converged")
             stage.code = "simulation_failed"
-        stage.converged = stage.code == "converged"
         if stage.code != "running" and stepper.method == "levenberg_marquardt":
             J, rollout = state.aux
             run.final_eval = (np.asarray(state.f_info.residual), np.asarray(J), rollout)
+            if stage.code != "simulation_failed" and not np.all(np.isfinite(run.final_eval[1])):
+                stage.reason = ("the Jacobian is not finite at these constants although the simulation runs: a "
+                                "derivative solve did not converge (the tangent MPCG to simulation.derivative_cg_tol "
+                                "or, with newton_iterations, the derivative iteration within its cap); try a "
+                                "smaller dt, a looser derivative_cg_tol or more newton_iterations: not converged")
+                stage.code = "derivative_failed"
+        stage.converged = stage.code == "converged"
         checkpoint.save(runs, y, state)
         if on_step:
             on_step(rec)

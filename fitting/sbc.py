@@ -34,12 +34,17 @@ DEFAULT = {
     "features_per_frame": 40, "noise_mm": 1.0, "prior_factor": 2.0, "seed": 0,
     "emcee": {"walkers": 16, "max_steps": 600, "check_every": 100, "tau_factor": 20.0, "tau_rtol": 0.05,
               "init_scale": 0.5},
-    "optimiser": {}, "one_step_frames": None,
+    "optimiser": {}, "one_step_frames": None, "start": "placed",
 }
 """The tiny problem: a 6 × 6 cloth swinging from two pinned corners, 20 fitted frames.
 ``optimiser``: :class:`~fitting.config.OptimiserConfig` keys of the fits; ``one_step_frames``:
 if given, the problem is rewritten with one step per frame and that many frames
-(:func:`~fitting.posterior_steps.one_step_per_frame`), to share a compilation with a sweep's."""
+(:func:`~fitting.posterior_steps.one_step_per_frame`), to share a compilation with a sweep's.
+``start``: ``placed`` (the fitter places the initial state from frame 0's noise-free dense
+map and its noisy features, as on a real capture: the intervals then leave out the initial
+state's error) or ``exact`` (frame 0's features are dropped, so the placement from the
+noise-free map of the flat first frame is the truth's initial state, and the calibration is
+of the constants' inference alone)."""
 
 
 def settings(**changes) -> dict:
@@ -81,6 +86,21 @@ def draw_truth(s: dict, index: int) -> dict[str, float]:
     return {k: float(math.exp(rng.uniform(math.log(lo), math.log(hi)))) for k, (lo, hi) in prior_box(s).items()}
 
 
+def _drop_first_frame_features(path: Path) -> None:
+    """Rewrite the sampled ``capture.npz`` at ``path`` without frame 0's features."""
+    from capture.outputs import write_capture
+
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    keep = data["feat_frame"] != 0
+    for k in [k for k in data if k.startswith("feat_")]:
+        data[k] = data[k][keep]
+    for k in ("count_initial", "count_matched", "count_verified"):
+        data[k] = data[k].copy()
+        data[k][0] = 0
+    write_capture(path, data)
+
+
 def replicate(index: int, s: dict) -> dict:
     """One calibration replicate (see the module docstring); a JSON-able dict."""
     import jax
@@ -107,6 +127,10 @@ def replicate(index: int, s: dict) -> dict:
         truth_cfg, fabric = _truth_and_fabric(s, truth, tmp)
         truth_cfg["features"]["seed"] = 1000 + index
         write_synthetic(TruthConfig.model_validate(truth_cfg), tmp, progress=False)
+        if s.get("start", "placed") == "exact":
+            _drop_first_frame_features(tmp / "capture_out" / "capture.npz")
+        elif s.get("start", "placed") != "placed":
+            raise ValueError(f"sbc settings: start must be 'placed' or 'exact', got {s['start']!r}")
         fabric["fit"] = {"parameters": {k: {"init": TABLE_3_1[k], "bounds": list(box[k])} for k in SEVEN},
                          "loss": {"features": {"noise_mm": s["noise_mm"]}}}
         cfg = parse_config(fabric, source=tmp / "fabric.yaml")

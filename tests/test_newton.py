@@ -174,3 +174,17 @@ def test_gradients_of_a_converged_rollout_match_central_differences():
             d[i] = eps
             fd = (float(_loss(log_theta + d)) - float(_loss(log_theta - d))) / (2 * eps)
             assert fd == pytest.approx(reverse[i], rel=1e-6), (GRAD_NAMES[i], eps, fd, reverse[i])
+
+
+@pytest.mark.parametrize("tol, max_iter, derivative_tol", [(1e-6, 60, 1e-10), (1e-8, 20, 1e-12), (1e-6, 5, 1e-10),
+                                                            (1e-3, 200, 1e-12)])
+def test_derivative_cap_covers_the_forward_iterations_rate(tol, max_iter, derivative_tol):
+    """Any rate at which the forward iteration meets ``tol`` within ``max_iter`` corrections
+    (from a unit relative residual) takes the derivative iteration to ``derivative_tol``
+    within its cap, and the cap never falls below MAX_DERIVATIVE_ITERATIONS."""
+    from clothjax.newton import MAX_DERIVATIVE_ITERATIONS, derivative_cap
+
+    cap = derivative_cap(tol, max_iter, derivative_tol)
+    slowest = tol ** (1 / max_iter)
+    assert slowest ** cap <= derivative_tol * (1 + 1e-9)
+    assert cap >= MAX_DERIVATIVE_ITERATIONS and cap <= max(MAX_DERIVATIVE_ITERATIONS, 2 * max_iter * 12)

@@ -67,29 +67,42 @@ def test_all_constants_fixed_is_a_no_op(tmp_path, swing_capture):
     assert doc["residuals"]["features"]["rms_mm"] < 1e-3
 
 
-def test_a_fit_whose_simulation_fails_says_so_and_not_converged():
-    """A start where every rollout fails has residuals FAILED_RESIDUAL and no gradient, so the
-    optimiser's test is met at once; the stage must report the failure instead."""
+def _stage_of_one_step(method, loss, ok, state, n=12):
+    """The stage that ``_run_stage`` makes of one step of a fake ``method`` stepper that
+    reports ``loss``, ``ok`` and done, with solver ``state``, for ``n`` residuals."""
     from types import SimpleNamespace
 
-    n = 12
-    failed = 0.5 * n * FAILED_RESIDUAL ** 2
-
     class Stepper:
-        method = "bfgs"
+        def step(self, y, state_, problem, w):
+            return y, state, loss, ok, True, y, 0
 
-        def step(self, y, state, problem, w):
-            return y, state, failed, True, True, y, 0
-
+    Stepper.method = method
     free = SimpleNamespace(names=["k_stretch"], values=lambda th: np.exp(th))
     cfg = SimpleNamespace(max_steps=5, stall_steps=3)
     run = FitRun(start=0, theta0=[0.0])
     stage = StageResult(window=3, steps=0, accepted=0, theta=[0.0], loss=float("nan"), converged=False,
                         reason="running")
     run.stages.append(stage)
-    _run_stage(Stepper(), SimpleNamespace(n_residuals=n), free, cfg, run, stage, 0, jnp.zeros(1), None,
+    _run_stage(Stepper(), SimpleNamespace(n_residuals=n), free, cfg, run, stage, 0, jnp.zeros(1), state,
                jnp.asarray(3), Checkpoint(None, ""), [run], progress=False, on_step=None, label="")
+    return stage
+
+
+def test_a_fit_whose_simulation_fails_says_so_and_not_converged():
+    """A start where every rollout fails has residuals FAILED_RESIDUAL and no gradient, so the
+    optimiser's test is met at once; the stage must report the failure instead."""
+    stage = _stage_of_one_step("bfgs", 0.5 * 12 * FAILED_RESIDUAL ** 2, True, None)
     assert stage.code == "simulation_failed" and not stage.converged and "simulation fails" in stage.reason
+
+
+def test_a_fit_whose_jacobian_is_not_finite_says_so_and_not_converged():
+    """Levenberg–Marquardt at a point where the rollout runs but a derivative solve failed (NaN
+    Jacobian): the solver stops with a failed linear solve; the stage must name the Jacobian."""
+    from types import SimpleNamespace
+
+    state = SimpleNamespace(aux=(np.full((12, 1), np.nan), None), f_info=SimpleNamespace(residual=np.ones(12)))
+    stage = _stage_of_one_step("levenberg_marquardt", float("nan"), False, state)
+    assert stage.code == "derivative_failed" and not stage.converged and "Jacobian is not finite" in stage.reason
 
 
 def test_recovers_seven_constants_from_three_times_off(tmp_path, swing_capture):
