@@ -15,10 +15,7 @@ Bounds on the other two are kept by projecting each trial point onto the box. A 
 in stages over growing windows of fitted frames (``fit.optimiser.windows``): over a short
 window the motion depends on the constants almost linearly, so the first stage is nearly
 convex, and the later ones refine its answer (``../shared/notes/fitting-measurements.md``).
-Each later stage starts from the previous stage's result or from the fit's start, whichever
-has the lower loss over its window, so a short window that pulls the constants far off is not
-followed into a worse fit. One compiled step serves every stage (the window is a traced
-argument of the rollout).
+One compiled step serves every stage (the window is a traced argument of the rollout).
 
 A stage stops when the solver's own test is met (converged), after ``max_steps`` steps, or
 after ``stall_steps`` steps without an accepted one; the reason is recorded, and a fit
@@ -69,8 +66,7 @@ def windows_for(spec, n_fitted: int) -> list[int]:
 class StageResult:
     """One window stage: ``window`` (fitted frames), steps taken and accepted, final θ and loss
     (½‖r‖²), whether the solver's test was met, its result ``code`` (one of :data:`RESULT_CODES`)
-    and why it stopped, in words; ``from_start``: it started from the fit's start instead of
-    the previous stage's result, whose loss over this window was higher."""
+    and why it stopped, in words."""
 
     window: int
     steps: int
@@ -80,7 +76,6 @@ class StageResult:
     converged: bool
     reason: str
     code: str = "running"
-    from_start: bool = False
 
 
 RESULT_CODES = ("running", "converged", "max_steps", "stalled", "solver_error", "simulation_failed",
@@ -348,15 +343,8 @@ def run_fit(problem: Problem, free: FreeParameters, cfg: OptimiserConfig, window
                 stage = run.stages[g]
                 y, state = checkpoint.load_state(y, state)
             else:
-                # A later window starts from the previous stage's result or from the fit's start,
-                # whichever has the lower loss over it: a short window can pull the constants far
-                # off, and the fit then never ends worse over a window than its start.
-                from_start = g > 0 and _better_from_start(problem, y, jnp.clip(jnp.asarray(th0), lo, hi), w)
-                if from_start:
-                    y = jnp.clip(jnp.asarray(th0), lo, hi)
-                    state = stepper.init(y, problem, w)
                 stage = StageResult(window=window, steps=0, accepted=0, theta=[float(t) for t in y],
-                                    loss=math.nan, converged=False, reason="running", from_start=bool(from_start))
+                                    loss=math.nan, converged=False, reason="running")
                 run.stages.append(stage)
             y = _run_stage(stepper, problem, free, cfg, run, stage, g, y, state, w, checkpoint, runs,
                            progress=progress, on_step=on_step, label=f"start {s} window {window}/{windows[-1]}")
@@ -418,17 +406,6 @@ def _run_stage(stepper, problem, free, cfg, run, stage, g, y, state, w, checkpoi
         bar.update(1)
     bar.close()
     return y
-
-
-def _better_from_start(problem: Problem, y, y0, window) -> bool:
-    """Whether the fit's start ``y0`` has a lower loss over ``window`` than ``y`` (or ``y``'s
-    is not finite)."""
-    def loss(t):
-        r, _ = _residuals_and_rollout(problem, t, window)
-        return float(0.5 * jnp.sum(r * r))
-
-    ly = loss(y)
-    return not math.isfinite(ly) or loss(y0) < ly
 
 
 def _simulation_failed(problem: Problem, loss: float) -> bool:

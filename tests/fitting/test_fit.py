@@ -105,37 +105,6 @@ def test_a_fit_whose_jacobian_is_not_finite_says_so_and_not_converged():
     assert stage.code == "derivative_failed" and not stage.converged and "Jacobian is not finite" in stage.reason
 
 
-def test_a_later_window_starts_from_the_fit_start_where_that_is_better(monkeypatch):
-    """A first window that pulls θ far off (here to 5, loss ½·5² against ½·0.5² at the start)
-    is not followed: the next window starts from the fit's start, and says so."""
-    from types import SimpleNamespace
-
-    import fitting.optimise as O
-
-    inits = []
-
-    class Stepper:
-        method = "bfgs"
-
-        def __init__(self, *args):
-            pass
-
-        def init(self, y, problem, w):
-            inits.append(float(np.asarray(y)[0]))
-
-        def step(self, y, state, problem, w):
-            return jnp.full_like(y, 5.0), state, 12.5, True, True, y, 1
-
-    monkeypatch.setattr(O, "_Stepper", Stepper)
-    monkeypatch.setattr(O, "_residuals_and_rollout", lambda problem, theta, window: (jnp.asarray(theta), None))
-    monkeypatch.setattr(O, "starts", lambda free, cfg: [np.array([0.5])])
-    free = SimpleNamespace(size=1, names=["k_stretch"], values=np.exp,
-                           theta_bounds=lambda: (np.array([-10.0]), np.array([10.0])))
-    runs = O.run_fit(SimpleNamespace(n_residuals=1), free, O.OptimiserConfig(max_steps=3), [2, 4], progress=False)
-    first, second = runs[0].stages
-    assert not first.from_start and second.from_start and inits[-1] == 0.5
-
-
 def test_recovers_seven_constants_from_three_times_off(tmp_path, swing_capture):
     # target 1 on a small setting: noise-free features from a rollout with the same dt and
     # integrator; every constant starts 3x off
