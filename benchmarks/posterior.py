@@ -88,6 +88,7 @@ def main(argv=None) -> dict:
     from fitting.optimise import best_run, run_fit
     from fitting.posterior import analyse, sample_posterior
     from fitting.posterior_density import build_density, ensemble_log_prob, laplace_in_coordinates, with_coordinates
+    from fitting.uncertainty import pinv_or_nan
 
     out = {"patches": a.patches, "walkers": a.walkers, "budget_s": a.budget_s, "device": jax.default_backend(),
            "devices": jax.local_device_count()}
@@ -100,7 +101,7 @@ def main(argv=None) -> dict:
         r, J, _ = best.final_eval
         J = np.asarray(J)
         theta = np.asarray(best.final.theta)
-        cov = np.linalg.pinv(J.T @ J, hermitian=True)
+        cov = pinv_or_nan(J.T @ J)
         out["fit_seconds"] = time.perf_counter() - t0
         out["fit"] = dict(zip(free.names, free.values(theta).tolist()))
         out["n_residuals"] = int(problem.n_residuals)

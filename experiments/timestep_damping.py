@@ -137,6 +137,7 @@ def fit_job(folder: str, scene: str, h_ms: float, integrator: str, cfg: dict) ->
 
     jax.config.update("jax_enable_x64", True)
     from fitting.optimise import best_run, run_fit
+    from fitting.uncertainty import pinv_or_nan
 
     truth = _truth(folder)
     _, base = scene_dicts(scene, cfg, truth)
@@ -147,7 +148,7 @@ def fit_job(folder: str, scene: str, h_ms: float, integrator: str, cfg: dict) ->
     # a Jacobian with NaN (a tangent solve that failed where the rollout did not) has no
     # Laplace covariance: its standard errors are NaN and the fit is left out of the slopes
     jac_ok = bool(np.all(np.isfinite(J)))
-    cov = np.linalg.pinv(J.T @ J, hermitian=True) if jac_ok else np.full((J.shape[1],) * 2, np.nan)
+    cov = pinv_or_nan(J.T @ J)
     vals = free.values(np.asarray(best.final.theta))
     return {"scene": scene, "h_ms": h_ms, "integrator": integrator, "values": dict(zip(free.names, vals.tolist())),
             "se_log": dict(zip(free.names, np.sqrt(np.diag(cov)).tolist())), "cov_log": cov.tolist(),
@@ -290,11 +291,11 @@ def main(argv=None) -> dict:
     # 6. calibration
     # (placed: the fitter's own initial state from frame 0's data; exact: the truth's)
     sb = sbc.settings(**{k: v for k, v in cfg["sbc"].items() if k not in ("replicates", "starts")})
-    sjobs = {f"sbc_{'' if st == 'placed' else st + '_'}{k:03d}": {"index": k, "s": {**sb, "start": st}}
-             for st in cfg["sbc"]["starts"] for k in range(cfg["sbc"]["replicates"])}
+    names = {st: [f"sbc_{'' if st == 'placed' else st + '_'}{k:03d}" for k in range(cfg["sbc"]["replicates"])]
+             for st in cfg["sbc"]["starts"]}
+    sjobs = {n: {"index": k, "s": {**sb, "start": st}} for st, ns in names.items() for k, n in enumerate(ns)}
     reps = run_jobs(sbc.replicate, sjobs, work / "sbc", **jobs_kw)
-    by_start = {st: [r for n, r in reps.items() if n.startswith("sbc_exact_") == (st == "exact")]
-                for st in cfg["sbc"]["starts"]}
+    by_start = {st: [reps[n] for n in ns if n in reps] for st, ns in names.items()}
     calib = {st: sbc.coverage(rs) for st, rs in by_start.items() if rs}
 
     # %% figures

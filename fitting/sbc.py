@@ -118,7 +118,11 @@ def replicate(index: int, s: dict) -> dict:
     from .posterior_steps import one_step_per_frame
     from .run import prepare
     from .synthetic import TruthConfig, write_synthetic
+    from .uncertainty import pinv_or_nan
 
+    start = s.get("start", "placed")
+    if start not in ("placed", "exact"):
+        raise ValueError(f"sbc settings: start must be 'placed' or 'exact', got {start!r}")
     t0 = time.time()
     truth = draw_truth(s, index)
     box = prior_box(s)
@@ -127,10 +131,8 @@ def replicate(index: int, s: dict) -> dict:
         truth_cfg, fabric = _truth_and_fabric(s, truth, tmp)
         truth_cfg["features"]["seed"] = 1000 + index
         write_synthetic(TruthConfig.model_validate(truth_cfg), tmp, progress=False)
-        if s.get("start", "placed") == "exact":
+        if start == "exact":
             _drop_first_frame_features(tmp / "capture_out" / "capture.npz")
-        elif s.get("start", "placed") != "placed":
-            raise ValueError(f"sbc settings: start must be 'placed' or 'exact', got {s['start']!r}")
         fabric["fit"] = {"parameters": {k: {"init": TABLE_3_1[k], "bounds": list(box[k])} for k in SEVEN},
                          "loss": {"features": {"noise_mm": s["noise_mm"]}}}
         cfg = parse_config(fabric, source=tmp / "fabric.yaml")
@@ -147,7 +149,7 @@ def replicate(index: int, s: dict) -> dict:
 
         r, J = residuals_and_jacobian(problem, jnp.asarray(theta), jnp.asarray(windows[-1]))
     J = np.asarray(J)
-    cov = np.linalg.pinv(J.T @ J, hermitian=True)              # σ known: s = 1
+    cov = pinv_or_nan(J.T @ J)                          # σ known: s = 1
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     log_truth = np.log([truth[k] for k in free.names])
     e = s["emcee"]

@@ -51,6 +51,15 @@ def _at_bound(t: float, lo: float, hi: float) -> str | None:
     return None
 
 
+def pinv_or_nan(A: np.ndarray, **pinv_kw) -> np.ndarray:
+    """The pseudo-inverse of a symmetric ``A (p, p)`` (numpy's, ``pinv_kw`` passed on), such as
+    JᵀJ, whose pseudo-inverse is θ's Laplace covariance with the noise scale known; all NaN
+    where ``A`` is not finite (a Jacobian whose derivative solve failed), where numpy raises."""
+    if not np.all(np.isfinite(A)):
+        return np.full(A.shape, np.nan)
+    return np.linalg.pinv(A, hermitian=True, **pinv_kw)
+
+
 def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=None) -> dict:
     """The uncertainty summary at θ (JSON-able): per-constant value, SE, relative SE, 95 %
     interval, verdict and ``at_bound`` ("lower", "upper" or None); the correlation matrix; the eigen-decomposition of the constants'
@@ -65,14 +74,14 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
     dof = max(N - p, 1)
     s2 = float(r @ r / dof)
     JtJ = J.T @ J
-    cov = s2 * np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True) if p else np.zeros((0, 0))
+    cov = s2 * pinv_or_nan(JtJ, rcond=1e-14) if p else np.zeros((0, 0))
     nc = len(free.names)
     cov_c = cov[:nc, :nc]
     se = np.sqrt(np.clip(np.diag(cov_c), 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov_c / np.outer(se, se)
-    info = np.linalg.pinv(cov_c / s2, hermitian=True) if nc else np.zeros((0, 0))
-    lam, vec = np.linalg.eigh(info) if nc else (np.zeros(0), np.zeros((0, 0)))
+    info = pinv_or_nan(cov_c / s2) if nc else np.zeros((0, 0))
+    lam, vec = np.linalg.eigh(info) if nc and np.all(np.isfinite(info)) else (np.full(nc, np.nan), np.full((nc, nc), np.nan))
     values = free.values(np.asarray(theta))
     th, (b_lo, b_hi) = np.asarray(theta), free.theta_bounds()
     constants = {}

@@ -208,3 +208,16 @@ def test_a_constant_on_a_bound_is_marked():
     assert _at_bound(np.log(1e-2), np.log(1e-8), np.log(1e-2)) == "upper"
     assert _at_bound(np.log(1e-5), np.log(1e-8), np.log(1e-2)) is None
     assert _at_bound(0.0, -np.inf, np.inf) is None
+
+
+def test_uncertainty_of_a_non_finite_jacobian_is_nan_not_an_error():
+    """A fit that ends as derivative_failed still gets its summary: NaN standard errors."""
+    from types import SimpleNamespace
+
+    free = SimpleNamespace(names=["k_stretch", "k_bend"], log=(True, True), values=np.exp,
+                           theta_bounds=lambda: (np.full(2, -10.0), np.full(2, 10.0)))
+    J = np.ones((6, 2))
+    J[0, 1] = np.nan
+    unc = gauss_newton(None, free, np.zeros(2), r=np.ones(6), J=J)
+    assert all(np.isnan(c["se_log"]) for c in unc["constants"].values())
+    assert np.isnan(unc["information_eigen"][0]["eigenvalue"])
