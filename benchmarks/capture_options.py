@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.capture_pipeline import SEQUENCES, add_run_arguments, frames_of, sequence
-from capture import atomic
+from clothjax import atomic
 from capture.run import RunOptions
 
 COLUMNS = (   # (header, summary key, format)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import atomic
+from clothjax import atomic
 from capture.evaluate import evaluate, format_summary
 from capture.run import RunOptions, run_capture
 from capture.synth.__main__ import parse_size

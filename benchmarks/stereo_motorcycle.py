@@ -30,7 +30,7 @@ import time
 import cv2
 import numpy as np
 
-from capture.atomic import write_figure
+from clothjax.atomic import write_figure
 from capture.hole_fill import fill_holes
 from capture.stereo import compute_disparity
 from capture.subpixel import reject_outliers, subpixel_refine

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.atomic import write_figure
+from clothjax.atomic import write_figure
 from capture.hole_fill import fill_holes
 from capture.subpixel import objective, reject_outliers, subpixel_refine
 

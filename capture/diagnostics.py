@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from capture import atomic
+from clothjax import atomic
 
 _NAN_COLOUR = (40, 40, 40)
 

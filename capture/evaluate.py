@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import atomic
+from clothjax import atomic
 from capture.outputs import load_npz, read_capture
 
 PRECISION_TOL = 0.002   # metres: a verified feature is correct if its (u, v) is this close to the truth

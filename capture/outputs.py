@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import atomic
+from clothjax import atomic
 
 # dense per-frame maps: key -> (trailing shape builder, dtype)
 DENSE = {

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import atomic, outputs
+from capture import outputs
+from clothjax import atomic
 
 # columns of the Table 6.2-like timing table -> stages summed into them
 TIMING_GROUPS = {

@@ -20,14 +20,13 @@ PLY is written through meshio.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import secrets
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_output
 
 log = logging.getLogger(__name__)
 
@@ -39,28 +38,6 @@ __all__ = [
     "export_frames",
     "read_obj",
 ]
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success move it onto ``path``.
-
-    The temporary file lives in the same folder (so ``os.replace`` is atomic) and
-    keeps the destination's suffix (so suffix-sniffing writers pick the right
-    format). On an exception the temporary file is removed and ``path`` is left
-    untouched.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A fresh unique name rather than tempfile.mkstemp, whose 0600 mode would be kept
-    # by os.replace; the writer creates the file with the usual umask permissions.
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp{path.suffix}"
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _positions(x, name: str = "x") -> np.ndarray:

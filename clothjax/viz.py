@@ -25,7 +25,8 @@ from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from clothjax.export import _faces, _positions, _uv, atomic_output
+from clothjax.atomic import atomic_output
+from clothjax.export import _faces, _positions, _uv
 
 __all__ = [
     "LIGHT_DIR",

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from capture.atomic import write_figure  # noqa: E402
+from clothjax.atomic import write_figure  # noqa: E402
 
 
 def loss_curve(path: Path, history: list[dict]) -> None:

@@ -38,7 +38,7 @@ import numpy as np
 import optimistix as optx
 from tqdm.auto import tqdm
 
-from clothjax.export import atomic_output
+from clothjax.atomic import atomic_output
 
 from .config import OptimiserConfig
 from .problem import FAILED_RESIDUAL, FreeParameters, Problem

@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from capture.atomic import write_text  # noqa: E402
+from clothjax.atomic import write_text  # noqa: E402
 
 FIGURES = ("corner.png", "marginals.png", "trace.png", "tau.png")
 

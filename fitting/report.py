@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.atomic import write_text
+from clothjax.atomic import write_text
 from clothjax.export import export_frames
 
 from . import figures

@@ -203,7 +203,7 @@ def sampled_capture(cfg: TruthConfig, truth: dict) -> dict:
 def write_synthetic(cfg: TruthConfig, out: Path, *, progress: bool = True) -> Path:
     """Simulate ``cfg`` and write the capture (folder or ``capture_out/capture.npz``) and
     ``truth.json`` / ``truth_rollout.npz`` into ``out``."""
-    from capture.atomic import savez, write_text
+    from clothjax.atomic import savez, write_text
     from capture.outputs import write_capture
 
     out = Path(out)

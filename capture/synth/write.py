@@ -15,7 +15,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from capture import atomic
+from clothjax import atomic
 from capture.rig import Rig, save_rig
 from capture.stereo import rectify
 from capture.synth.raster import interpolate, project, rasterise

@@ -1,0 +1,133 @@
+"""The project's one atomic writer, and strict JSON.
+
+Every file the project writes goes through :func:`atomic_output`: a temporary file beside the
+target, then ``os.replace``, so a reader (or a restarted run) never sees a half-written file
+under the real name. The other writers here are thin wrappers over it.
+
+JSON is written strictly (RFC 8259): a value that is not finite becomes ``null`` and a sibling
+key ``<key>_reason`` says what it was (:func:`strict_json`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["atomic_output", "write_bytes", "write_text", "write_json", "strict_json", "savez", "write_png",
+           "write_figure"]
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success move it onto ``path``.
+
+    The temporary file lives in the same folder (so ``os.replace`` is atomic) and keeps the
+    destination's suffix (so suffix-sniffing writers pick the right format). On an exception the
+    temporary file is removed and ``path`` is left untouched. Parent folders are created.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # A fresh unique name rather than tempfile.mkstemp, whose 0600 mode would be kept
+    # by os.replace; the writer creates the file with the usual umask permissions.
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp{path.suffix}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_bytes(path, data: bytes) -> None:
+    with atomic_output(path) as tmp:
+        Path(tmp).write_bytes(data)
+
+
+def write_text(path, text: str) -> None:
+    write_bytes(path, text.encode("utf-8"))
+
+
+def _describe(v: float) -> str:
+    return "NaN (not a number)" if math.isnan(v) else ("+infinity" if v > 0 else "-infinity")
+
+
+def strict_json(obj):
+    """``obj`` with numpy scalars and arrays as plain Python, and every non-finite float as ``None``.
+
+    In a dict, a key whose value is (or contains) a non-finite number gets a sibling
+    ``<key>_reason`` naming what was there ("+infinity at [1]"), unless the caller already set one.
+    """
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            out[k] = strict_json(v)
+            if f"{k}_reason" not in obj:
+                bad = _nonfinite(v)
+                if bad:
+                    out[f"{k}_reason"] = bad
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return strict_json(obj.tolist())
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _nonfinite(v) -> str | None:
+    """What is not finite in a float or a flat list of floats, in words; None when all is finite."""
+    if isinstance(v, (float, np.floating)) and not math.isfinite(float(v)):
+        return _describe(float(v))
+    if isinstance(v, np.ndarray) and v.dtype.kind == "f" and v.ndim == 1:
+        v = v.tolist()
+    if isinstance(v, (list, tuple)) and v and all(isinstance(x, (float, int, np.floating, np.integer))
+                                                  or x is None for x in v):
+        bad = [f"{_describe(float(x))} at [{i}]" for i, x in enumerate(v)
+               if isinstance(x, (float, np.floating)) and not math.isfinite(float(x))]
+        return "; ".join(bad) or None
+    return None
+
+
+def write_json(path, doc, *, indent: int | None = 1) -> None:
+    """``doc`` as strict JSON (:func:`strict_json`), written atomically."""
+    write_text(path, json.dumps(strict_json(doc), indent=indent, allow_nan=False) + "\n")
+
+
+def savez(path, *, compressed: bool = False, **arrays) -> None:
+    """np.savez (or savez_compressed) to ``path`` atomically; no pickled objects."""
+    with atomic_output(path) as tmp:
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+
+
+def write_png(path, image: np.ndarray) -> None:
+    """image: (H, W) or (H, W, 3) uint8 (BGR for colour), encoded by OpenCV."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode the image as PNG")
+    write_bytes(path, buf.tobytes())
+
+
+def write_figure(path, fig, *, dpi: int = 100) -> None:
+    """Save a matplotlib figure as PNG to ``path`` atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    plt.close(fig)
