@@ -17,6 +17,10 @@ class InputError(ValueError):
     """Bad input: the message names the file, key or array, what was found and what was expected."""
 
 
+class MissingInput(InputError, FileNotFoundError):
+    """An input file or folder that does not exist (also a ``FileNotFoundError``)."""
+
+
 class FileFormatError(InputError):
     """A file that cannot be read as what it should be (truncated, foreign, wrong keys or shapes)."""
 
