@@ -22,22 +22,30 @@ Writes ``<capture_out_dir>/evaluation.json`` (or --json) and prints a summary.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from clothjax import atomic
+from clothjax import atomic, npz_check
+from clothjax.errors import FileFormatError, OutputError, cli_errors
+from clothjax.npz_check import Spec
+from clothjax.output_folder import check_output_folder
 from capture.outputs import load_npz, read_capture
 
 PRECISION_TOL = 0.002   # metres: a verified feature is correct if its (u, v) is this close to the truth
 SLOW_UV = 0.0005        # metres per frame: pixels whose true (u, v) changes less count for the jitter
 
 
+GROUND_TRUTH = {"uv": Spec(("G", "H", "W", 2), "f"), "points": Spec(("G", "H", "W", 3), "f"),
+                "disparity": Spec(("G", "H", "W"), "f"), "tri_id": Spec(("G", "H", "W"), "iu"),
+                "frame_numbers": Spec(("G",), "iu")}
+
+
 def read_ground_truth(folder) -> dict:
-    _, gt = load_npz(folder, "ground_truth.npz", ("uv", "points", "disparity", "tri_id", "frame_numbers"),
-                     hint=" (write it with python -m capture.synth)")
+    """``<folder>/ground_truth.npz`` (capture.synth), checked: G frames of (H, W) truth maps."""
+    path, gt = load_npz(folder, "ground_truth.npz", (), hint=" (write it with python -m capture.synth)")
+    npz_check.check_arrays(path, gt, GROUND_TRUTH, what="ground_truth.npz")
     return gt
 
 
@@ -150,12 +158,12 @@ def evaluate(capture_out, synthetic_folder) -> dict:
     gt = read_ground_truth(synthetic_folder)
     gt_index = {int(n): i for i, n in enumerate(gt["frame_numbers"])}
     if run["uv"].shape[1:3] != gt["uv"].shape[1:3]:
-        raise ValueError(f"{capture_out}: capture grid {run['uv'].shape[1:3]} differs from ground truth grid "
+        raise FileFormatError(f"{capture_out}: capture grid {run['uv'].shape[1:3]} differs from ground truth grid "
                          f"{gt['uv'].shape[1:3]} of {synthetic_folder}")
     rows = []
     for k, n in enumerate(run["frame_numbers"]):
         if int(n) not in gt_index:
-            raise ValueError(f"{synthetic_folder}: ground truth has no frame {int(n)}")
+            raise FileFormatError(f"{synthetic_folder}: ground truth has no frame {int(n)}")
         rows.append(evaluate_frame(run, k, gt, gt_index[int(n)]))
         if k > 0 and int(run["frame_numbers"][k - 1]) == int(n) - 1 and int(n) - 1 in gt_index:
             rows[-1]["uv_jitter_mm"], rows[-1]["uv_jitter_pixels"] = uv_jitter(run, k, gt, gt_index[int(n)])
@@ -177,7 +185,8 @@ def evaluate(capture_out, synthetic_folder) -> dict:
     summary["frames_failed"] = [int(x) for x in run.get("failed_frames", [])]
     if "initial" in summary and summary.get("initial"):
         summary["verified_share_of_detected"] = summary["verified"] / summary["initial"]
-    return {"summary": summary, "frames": rows, "precision_tolerance_m": PRECISION_TOL}
+    return {"summary": summary, "frames": rows, "precision_tolerance_m": PRECISION_TOL,
+            "notes": list(run["load_notes"])}
 
 
 def format_summary(result: dict) -> str:
@@ -205,23 +214,33 @@ def format_summary(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m capture.evaluate", description="Score a capture.run output "
                                 "against a synthetic capture's ground truth.")
     p.add_argument("capture_out", help="capture.run output folder (with capture.npz)")
     p.add_argument("synthetic_folder", help="synthetic capture folder (with ground_truth.npz)")
     p.add_argument("--json", help="where to write the scores (default <capture_out>/evaluation.json)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     a = p.parse_args(argv)
-    try:
-        result = evaluate(a.capture_out, a.synthetic_folder)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     out = Path(a.json) if a.json else Path(a.capture_out) / "evaluation.json"
-    atomic.write_text(out, json.dumps(result, indent=2))
+    if out.is_dir():
+        raise OutputError(f"--json {out}: is a folder, expected a file name")
+    check_output_folder(out.parent)
+    result = evaluate(a.capture_out, a.synthetic_folder)
+    for note in result["notes"]:
+        print(f"warning: {note}")
+    try:
+        atomic.write_json(out, result, indent=2)
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write the scores ({exc.strerror or exc})") from exc
     print(format_summary(result))
     print(f"wrote {out}")
     return 0
+
+
+def main(argv=None) -> int:
+    """The command line; an input error is ``error: …`` and exit 2 (``--debug``: its traceback)."""
+    return cli_errors(_main, argv)
 
 
 if __name__ == "__main__":

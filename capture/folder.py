@@ -27,12 +27,15 @@ Default layout (every name can be changed by an optional ``capture.yaml``)::
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import yaml
+
+from clothjax.errors import FileFormatError, InputError, MissingInput
 
 from capture.rig import Rig, load_rig
 
@@ -67,19 +70,24 @@ class CaptureFolder:
 
 
 def read_grey(path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
-    """Read an image file as (H, W) uint8 greyscale; check (width, height) if given.
+    """Read an image file as (H, W) uint8 greyscale (colour converted); check (width, height) if given.
 
-    Raises FileNotFoundError / ValueError naming the file.
-    """
+    The one reader of the capture's images. Raises :class:`MissingInput` (no such file, or a
+    folder) and :class:`FileFormatError` (empty, not decodable, wrong size) naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"image not found: {path}")
+        raise MissingInput(f"image not found: {path}" if not path.exists() else f"{path}: is a folder, expected an image")
+    if path.stat().st_size == 0:
+        raise FileFormatError(f"{path}: empty file (0 bytes), expected an image")
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise ValueError(f"{path}: unreadable image file (OpenCV could not decode it)")
+    if img is None or img.size == 0:
+        raise FileFormatError(f"{path}: unreadable image file (OpenCV could not decode it; truncated or "
+                              f"not one of {', '.join(IMAGE_SUFFIXES)}?)")
+    if img.dtype != np.uint8:
+        raise FileFormatError(f"{path}: {img.dtype} pixels, expected 8-bit greyscale or colour")
     if expected_size is not None and (img.shape[1], img.shape[0]) != tuple(expected_size):
-        raise ValueError(f"{path}: wrong image size {img.shape[1]}x{img.shape[0]}, the rig says "
-                         f"{expected_size[0]}x{expected_size[1]} (width x height)")
+        raise FileFormatError(f"{path}: wrong image size {img.shape[1]}x{img.shape[0]}, the rig says "
+                              f"{expected_size[0]}x{expected_size[1]} (width x height)")
     return img
 
 
@@ -87,11 +95,11 @@ def _yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read YAML ({exc})") from exc
+        raise InputError(f"{path}: cannot read YAML ({exc})") from exc
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a YAML mapping")
+        raise InputError(f"{path}: expected a YAML mapping")
     return data
 
 
@@ -99,9 +107,9 @@ def _positive(value, where: str) -> float:
     try:
         out = float(value)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: expected a positive number, got {value!r}") from exc
+        raise InputError(f"{where}: expected a positive number, got {value!r}") from exc
     if not np.isfinite(out) or out <= 0:
-        raise ValueError(f"{where}: expected a positive number, got {value!r}")
+        raise InputError(f"{where}: expected a positive number, got {value!r}")
     return out
 
 
@@ -115,7 +123,7 @@ def _numbered_images(folder: Path) -> dict[int, Path]:
             continue
         n = int(m.group(1))
         if n in out:
-            raise ValueError(f"{folder}: frame {n} appears twice ({out[n].name} and {p.name})")
+            raise InputError(f"{folder}: frame {n} appears twice ({out[n].name} and {p.name})")
         out[n] = p
     return out
 
@@ -136,7 +144,7 @@ def load_capture(path) -> CaptureFolder:
     elif path.is_file():
         root, cfg_path, cfg = path.parent, path, _yaml(path)
     else:
-        raise FileNotFoundError(f"capture folder or capture.yaml not found: {path}")
+        raise MissingInput(f"capture folder or capture.yaml not found: {path}")
 
     rig_paths = _rig_paths(cfg.get("rig", "rig.yaml"), root, cfg_path)
     frames_dir = root / cfg.get("frames", "frames")
@@ -149,24 +157,24 @@ def load_capture(path) -> CaptureFolder:
     else:
         ref_yaml = root / cfg.get("reference_yaml", "reference.yaml")
         if not ref_yaml.is_file():
-            raise FileNotFoundError(f"{ref_yaml}: missing; it must give 'metres_per_pixel' of {ref_path.name} "
+            raise MissingInput(f"{ref_yaml}: missing; it must give 'metres_per_pixel' of {ref_path.name} "
                                     f"(or put metres_per_pixel in capture.yaml)")
         data = _yaml(ref_yaml)
         if "metres_per_pixel" not in data:
-            raise ValueError(f"{ref_yaml}: missing key 'metres_per_pixel'")
+            raise InputError(f"{ref_yaml}: missing key 'metres_per_pixel'")
         mpp = _positive(data["metres_per_pixel"], f"{ref_yaml}: key 'metres_per_pixel'")
 
     if not frames_dir.is_dir():
-        raise FileNotFoundError(f"frames folder not found: {frames_dir}")
+        raise MissingInput(f"frames folder not found: {frames_dir}")
     per_cam: dict[str, dict[int, Path]] = {}
     for cam in rig.cameras:
         cam_dir = frames_dir / cam.name
         if not cam_dir.is_dir():
-            raise FileNotFoundError(f"{cam_dir}: missing frames folder for rig camera '{cam.name}' "
+            raise MissingInput(f"{cam_dir}: missing frames folder for rig camera '{cam.name}' "
                                     f"(rig {' + '.join(p.name for p in rig_paths)} lists {[c.name for c in rig.cameras]})")
         per_cam[cam.name] = _numbered_images(cam_dir)
         if not per_cam[cam.name]:
-            raise ValueError(f"{cam_dir}: no numbered frame images (expected e.g. 000.png)")
+            raise InputError(f"{cam_dir}: no numbered frame images (expected e.g. 000.png)")
     ref_name = rig.cameras[0].name
     numbers = sorted(per_cam[ref_name])
     for cam in rig.cameras[1:]:
@@ -175,10 +183,10 @@ def load_capture(path) -> CaptureFolder:
         extra = [n for n in have if n not in per_cam[ref_name]]
         if missing:
             ref_file = per_cam[ref_name][missing[0]]
-            raise FileNotFoundError(f"{frames_dir / cam.name / ref_file.name}: missing; camera '{cam.name}' lacks "
+            raise MissingInput(f"{frames_dir / cam.name / ref_file.name}: missing; camera '{cam.name}' lacks "
                                     f"frame(s) {missing[:10]} that camera '{ref_name}' has")
         if extra:
-            raise ValueError(f"{frames_dir / cam.name / have[extra[0]].name}: camera '{cam.name}' has frame(s) "
+            raise InputError(f"{frames_dir / cam.name / have[extra[0]].name}: camera '{cam.name}' has frame(s) "
                              f"{extra[:10]} that reference camera '{ref_name}' lacks")
     frame_paths = {cam.name: [per_cam[cam.name][n] for n in numbers] for cam in rig.cameras}
 
@@ -191,7 +199,7 @@ def load_capture(path) -> CaptureFolder:
                 read_grey(hits[0], cam.image_size)
                 background[cam.name] = hits[0]
     elif "background" in cfg:
-        raise FileNotFoundError(f"{cfg_path}: background folder {bg_dir} not found")
+        raise MissingInput(f"{cfg_path}: background folder {bg_dir} not found")
 
     frame_times = _frame_times(root, cfg, cfg_path, numbers)
     stereo = _stereo_options(cfg.get("stereo", {}), cfg_path)
@@ -204,7 +212,7 @@ def load_capture(path) -> CaptureFolder:
 def _rig_paths(value, root: Path, cfg_path: Path) -> tuple[Path, ...]:
     items = value if isinstance(value, list) else [value]
     if not items or not all(isinstance(v, str) and v for v in items):
-        raise ValueError(f"{cfg_path}: key 'rig' must be a file name or a non-empty list of file "
+        raise InputError(f"{cfg_path}: key 'rig' must be a file name or a non-empty list of file "
                          f"names, got {value!r}")
     return tuple(root / v for v in items)
 
@@ -229,13 +237,13 @@ _STEREO_KEYS = ("min_disparity", "num_disparities", "block_size")
 
 def _stereo_options(opts, cfg_path: Path) -> dict:
     if not isinstance(opts, dict):
-        raise ValueError(f"{cfg_path}: key 'stereo' must be a mapping of {_STEREO_KEYS}")
+        raise InputError(f"{cfg_path}: key 'stereo' must be a mapping of {_STEREO_KEYS}")
     out = {}
     for key, val in opts.items():
         if key not in _STEREO_KEYS:
-            raise ValueError(f"{cfg_path}: unknown key 'stereo.{key}' (expected one of {_STEREO_KEYS})")
+            raise InputError(f"{cfg_path}: unknown key 'stereo.{key}' (expected one of {_STEREO_KEYS})")
         if not isinstance(val, int) or isinstance(val, bool):
-            raise ValueError(f"{cfg_path}: key 'stereo.{key}' must be an integer, got {val!r}")
+            raise InputError(f"{cfg_path}: key 'stereo.{key}' must be an integer, got {val!r}")
         out[key] = val
     return out
 
@@ -244,14 +252,23 @@ def _frame_times(root: Path, cfg: dict, cfg_path: Path, numbers: list[int]) -> n
     times_path = root / cfg.get("frame_times", "frame_times.txt")
     if times_path.is_file():
         try:
-            times = np.loadtxt(times_path, dtype=np.float64, ndmin=1)
-        except ValueError as exc:
-            raise ValueError(f"{times_path}: expected one number (seconds) per line ({exc})") from exc
+            with warnings.catch_warnings():       # an empty file: numpy's "input contained no data"
+                warnings.simplefilter("ignore", UserWarning)
+                times = np.loadtxt(times_path, dtype=np.float64, ndmin=1)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise InputError(f"{times_path}: expected one number (seconds) per line ({exc})") from exc
         if times.shape != (len(numbers),):
-            raise ValueError(f"{times_path}: has {times.size} times but there are {len(numbers)} frames")
+            raise InputError(f"{times_path}: has {times.size} times but there are {len(numbers)} frames")
+        if not np.all(np.isfinite(times)):
+            k = int(np.argmin(np.isfinite(times)))
+            raise InputError(f"{times_path}: line {k + 1} (frame {numbers[k]}) is {times[k]}, expected a finite time")
+        if len(times) > 1 and not np.all(np.diff(times) > 0):
+            k = int(np.argmin(np.diff(times) > 0))
+            raise InputError(f"{times_path}: times must increase with the frame number; frame {numbers[k + 1]} "
+                             f"({times[k + 1]} s) is not after frame {numbers[k]} ({times[k]} s)")
         return times
     if "frame_times" in cfg:
-        raise FileNotFoundError(f"{cfg_path}: frame_times file {times_path} not found")
+        raise MissingInput(f"{cfg_path}: frame_times file {times_path} not found")
     fps = _positive(cfg.get("fps", 1.0), f"{cfg_path}: key 'fps'")
     return np.asarray(numbers, dtype=np.float64) / fps
 
@@ -259,7 +276,7 @@ def _frame_times(root: Path, cfg: dict, cfg_path: Path, numbers: list[int]) -> n
 def read_frame(capture: CaptureFolder, k: int) -> list[np.ndarray]:
     """Images of the k-th frame (index into ``frame_numbers``), one (H, W) uint8 per rig camera.
 
-    Raises ValueError / FileNotFoundError naming the bad file (unreadable, wrong size).
+    Raises :class:`FileFormatError` / :class:`MissingInput` naming the bad file (unreadable, wrong size).
     """
     return [read_grey(capture.frame_paths[cam.name][k], cam.image_size) for cam in capture.rig.cameras]
 

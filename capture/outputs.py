@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clothjax import atomic
+from clothjax import atomic, npz_check
+from clothjax.errors import FileFormatError, MissingInput
+from clothjax.npz_check import Spec
 
 # dense per-frame maps: key -> (trailing shape builder, dtype)
 DENSE = {
@@ -67,16 +69,21 @@ def write_frame(path, record: dict) -> None:
     atomic.savez(path, **record)
 
 
+def frame_schema() -> dict[str, Spec]:
+    """What ``frames/NNN.npz`` holds: the per-frame keys without the leading F axis."""
+    schema = {k: Spec(shape("H", "W"), "b" if dtype is np.bool_ else "f") for k, (shape, dtype) in DENSE.items()}
+    schema.update({f"feat_{k}": Spec(("M",) + shape, "f" if dtype is np.float64 else "iu")
+                   for k, (shape, dtype) in SPARSE.items()})
+    schema.update({f"count_{k}": Spec((), "iu") for k in COUNTS})
+    schema.update(frame_number=Spec((), "iu"), frame_time=Spec((), "fiu"))
+    return schema
+
+
 def read_frame(path) -> dict:
-    """Load a per-frame npz written by :func:`write_frame`; ValueError naming the file if damaged."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            rec = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: unreadable per-frame result ({exc})") from exc
-    missing = [k for k in FRAME_KEYS + ("frame_number", "frame_time") if k not in rec]
-    if missing:
-        raise ValueError(f"{path}: per-frame result lacks keys {missing}")
+    """Load a per-frame npz written by :func:`write_frame`, checked against :func:`frame_schema`;
+    :class:`~clothjax.errors.FileFormatError` naming the file and array if damaged or foreign."""
+    rec = npz_check.load_npz(path, what="per-frame result")
+    npz_check.check_arrays(path, rec, frame_schema(), what="per-frame result")
     return rec
 
 
@@ -132,37 +139,98 @@ def write_capture(path, data: dict) -> None:
     atomic.savez(path, **data)
 
 
-REQUIRED = ("points", "uv", "mask", "feat_pixel", "feat_uv", "feat_xyz", "feat_seed_group", "feat_frame",
-            "frame_numbers", "frame_times", "metres_per_pixel", "rig_K", "rig_R", "rig_t")
+def capture_schema() -> dict[str, Spec]:
+    """The arrays of capture.npz (capture/README.md's table) and which must be there."""
+    f, i, txt = "f", "iu", "US"
+    s = {"points": Spec(("F", "H", "W", 3), f), "uv": Spec(("F", "H", "W", 2), f), "mask": Spec(("F", "H", "W"), "b"),
+         "disparity_raw": Spec(("F", "H", "W"), f, False), "disparity": Spec(("F", "H", "W"), f, False),
+         "feat_pixel": Spec(("M", 2), f), "feat_uv": Spec(("M", 2), f), "feat_xyz": Spec(("M", 3), f),
+         "feat_seed_group": Spec(("M",), i), "feat_ref_index": Spec(("M",), i, False), "feat_frame": Spec(("M",), i),
+         "frame_numbers": Spec(("F",), i), "frame_times": Spec(("F",), "fiu")}
+    s.update({f"count_{k}": Spec(("F",), i, False) for k in COUNTS})
+    s.update(stage_names=Spec(("S",), txt, False), stage_seconds=Spec(("F", "S"), f, False),
+             failed_frames=Spec(("K",), i, False), failed_reasons=Spec(("K",), txt, False),
+             metres_per_pixel=Spec((), "fiu"), rig_names=Spec(("C",), txt, False), rig_K=Spec(("C", 3, 3), f),
+             rig_dist=Spec(("C", 5), f, False), rig_R=Spec(("C", 3, 3), f), rig_t=Spec(("C", 3), f),
+             rig_image_size=Spec(("C", 2), i, False), rect_R_ref=Spec((3, 3), f, False),
+             rect_P_ref=Spec((3, 4), f, False), rect_P_other=Spec((3, 4), f, False), rect_Q=Spec((4, 4), f, False),
+             rect_size=Spec((2,), i, False))
+    return s
+
+
+REQUIRED = tuple(k for k, spec in capture_schema().items() if spec.required)
 
 
 def load_npz(path, default_name: str, required, *, hint: str = "") -> tuple[Path, dict]:
     """Load ``path`` (or ``path/default_name`` for a folder) into a dict of arrays, checking
-    ``required`` keys; FileNotFoundError / ValueError naming the file."""
+    ``required`` keys; :class:`~clothjax.errors.MissingInput` / :class:`~clothjax.errors.FileFormatError`
+    naming the file."""
     path = Path(path)
     if path.is_dir():
         path = path / default_name
     if not path.is_file():
-        raise FileNotFoundError(f"{default_name.removesuffix('.npz').replace('_', ' ')} not found: {path}{hint}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: unreadable {default_name} ({exc})") from exc
+        raise MissingInput(f"{default_name.removesuffix('.npz').replace('_', ' ')} not found: {path}{hint}")
+    data = npz_check.load_npz(path, what=default_name)
     missing = [k for k in required if k not in data]
     if missing:
-        raise ValueError(f"{path}: not a {default_name}, lacks keys {missing}")
+        raise FileFormatError(f"{path}: not a {default_name}, lacks keys {missing}")
     return path, data
 
 
 def read_capture(path) -> dict:
-    """Load capture.npz into a dict of arrays; FileNotFoundError / ValueError naming the file."""
-    path, data = load_npz(path, "capture.npz", REQUIRED)
-    F = len(data["frame_numbers"])
-    for key in ("points", "uv", "mask"):
-        if data[key].shape[0] != F:
-            raise ValueError(f"{path}: {key} has {data[key].shape[0]} frames, frame_numbers has {F}")
+    """Load capture.npz (a file, or the folder holding it) into a dict of arrays, checked.
+
+    Keys, dtypes and shapes follow :func:`capture_schema` (one F, H, W, M, C throughout);
+    ``frame_numbers`` are distinct, ``feat_frame`` indexes the stored frames, the frame times,
+    ``metres_per_pixel`` and the rig are finite. Anything else raises
+    :class:`~clothjax.errors.FileFormatError` (or ``MissingInput``) naming the file and the
+    array. Verified features with a coordinate that is not finite are dropped and ±infinity in
+    the dense maps becomes NaN ("unknown"); each such drop is counted in words in the list
+    ``data["load_notes"]`` (empty when nothing was dropped), for the caller to print and report.
+    """
+    path, data = load_npz(path, "capture.npz", ())
+    sizes = npz_check.check_arrays(path, data, capture_schema(), what="capture.npz")
+    F, M = sizes["F"], sizes["M"]
+    numbers = data["frame_numbers"]
+    if len(np.unique(numbers)) != F:
+        dup = sorted({int(n) for n in numbers if np.sum(numbers == n) > 1})
+        raise FileFormatError(f"{path}: frame_numbers repeats frame(s) {dup}; expected each frame once")
+    ff = data["feat_frame"]
+    if M and (ff.min() < 0 or ff.max() >= F):
+        bad = sorted({int(v) for v in ff if not 0 <= v < F})[:10]
+        raise FileFormatError(f"{path}: feat_frame has {bad}, expected indices 0..{F - 1} of the {F} stored frames")
+    _refuse_nonfinite(path, data, ("frame_times", "metres_per_pixel", "rig_K", "rig_R", "rig_t", "rig_dist",
+                                   "rect_R_ref", "rect_P_ref", "rect_P_other", "rect_Q"), numbers)
+    if not float(data["metres_per_pixel"]) > 0:
+        raise FileFormatError(f"{path}: metres_per_pixel is {float(data['metres_per_pixel'])}, expected > 0")
+    notes = []
+    bad_rows = ~np.ones(M, bool)
+    for key in ("feat_pixel", "feat_uv", "feat_xyz"):
+        bad_rows |= ~np.all(np.isfinite(data[key]), axis=1)
+    if bad_rows.any():
+        frames = sorted({int(numbers[k]) for k in ff[bad_rows]})
+        notes.append(f"{path}: dropped {int(bad_rows.sum())} of {M} verified features whose feat_pixel, feat_uv "
+                     f"or feat_xyz is not finite (NaN or infinity), in frame(s) {frames[:10]}"
+                     + (" ..." if len(frames) > 10 else ""))
+        for key in [k for k in data if k.startswith("feat_")]:
+            data[key] = data[key][~bad_rows]
+    for key in ("points", "uv", "disparity_raw", "disparity"):
+        if key in data and np.isinf(data[key]).any():
+            inf = np.isinf(data[key])
+            notes.append(f"{path}: {key} has {int(inf.sum())} infinite values, read as NaN (unknown)")
+            data[key] = np.where(inf, np.nan, data[key]).astype(data[key].dtype)
+    data["load_notes"] = notes
     return data
+
+
+def _refuse_nonfinite(path, data: dict, keys, numbers) -> None:
+    for key in keys:
+        if key in data and not np.all(np.isfinite(data[key])):
+            arr = np.atleast_1d(data[key])
+            where = np.argwhere(~np.isfinite(arr))[0].tolist()
+            at = (f" (frame {int(numbers[where[0]])})" if key == "frame_times" else f" at index {where}")
+            raise FileFormatError(f"{path}: {key} has a value that is not finite{at}: "
+                                  f"{arr[tuple(where)]}; expected finite numbers")
 
 
 def frame_features(data: dict, k: int) -> dict:

@@ -48,6 +48,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from clothjax.errors import FileFormatError, InputError, MissingInput
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -95,26 +97,26 @@ def _array(value, shape, where: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: expected numbers of shape {shape}, got {value!r}") from exc
+        raise InputError(f"{where}: expected numbers of shape {shape}, got {value!r}") from exc
     if arr.shape != shape:
         if arr.size == int(np.prod(shape)):
             arr = arr.reshape(shape)
         else:
-            raise ValueError(f"{where}: expected shape {shape}, got shape {arr.shape}")
+            raise InputError(f"{where}: expected shape {shape}, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{where}: contains NaN or infinity")
+        raise InputError(f"{where}: contains NaN or infinity")
     return arr
 
 
 def _dist(value, where: str) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64).ravel()
     if arr.size not in (4, 5, 8, 12, 14):
-        raise ValueError(f"{where}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {arr.size}")
+        raise InputError(f"{where}: expected 4, 5, 8, 12 or 14 distortion coefficients, got {arr.size}")
     if arr.size > 5 and np.any(arr[5:] != 0):
-        raise ValueError(f"{where}: only (k1, k2, p1, p2, k3) are supported; coefficients beyond the "
+        raise InputError(f"{where}: only (k1, k2, p1, p2, k3) are supported; coefficients beyond the "
                          f"fifth must be zero, got {arr[5:].tolist()}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{where}: contains NaN or infinity")
+        raise InputError(f"{where}: contains NaN or infinity")
     out = np.zeros(5)
     out[: min(5, arr.size)] = arr[:5]
     return out
@@ -124,21 +126,21 @@ def _check_K(K: np.ndarray, where: str) -> None:
     # A usable pinhole intrinsic matrix is upper triangular with positive focal lengths and
     # last row (0, 0, 1); a zero focal length makes it singular (no inverse projection).
     if abs(np.linalg.det(K)) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"{where}: singular intrinsics (need fx > 0, fy > 0, det K != 0), got {K.tolist()}")
+        raise InputError(f"{where}: singular intrinsics (need fx > 0, fy > 0, det K != 0), got {K.tolist()}")
     if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0 or K[2, 0] != 0:
-        raise ValueError(f"{where}: intrinsics must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+        raise InputError(f"{where}: intrinsics must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
                          f"got {K.tolist()}")
 
 
 def _check_R(R: np.ndarray, where: str) -> None:
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: not a rotation matrix (need R R^T = I, det R = +1)")
+        raise InputError(f"{where}: not a rotation matrix (need R R^T = I, det R = +1)")
 
 
 def _size(value, where: str) -> tuple[int, int]:
     arr = np.asarray(value).ravel()
     if arr.size != 2 or not np.all(arr > 0) or not np.all(arr == np.round(arr)):
-        raise ValueError(f"{where}: expected [width, height] positive integers, got {value!r}")
+        raise InputError(f"{where}: expected [width, height] positive integers, got {value!r}")
     return int(arr[0]), int(arr[1])
 
 
@@ -157,24 +159,24 @@ def make_camera(name, K, dist, R, t, image_size, where: str = "camera") -> Camer
 
 def _rig_from_ours(where: str, data) -> Rig:
     if not isinstance(data, dict) or "cameras" not in data:
-        raise ValueError(f"{where}: expected a mapping with key 'cameras' (our rig YAML) or an OpenCV "
+        raise InputError(f"{where}: expected a mapping with key 'cameras' (our rig YAML) or an OpenCV "
                          f"FileStorage file starting with '%YAML:1.0'")
     entries = data["cameras"]
     if not isinstance(entries, list) or len(entries) < 2:
-        raise ValueError(f"{where}: key 'cameras' must list at least two cameras (reference and partner)")
+        raise InputError(f"{where}: key 'cameras' must list at least two cameras (reference and partner)")
     cams = []
     for i, entry in enumerate(entries):
         at = f"{where}: cameras[{i}]"
         if not isinstance(entry, dict):
-            raise ValueError(f"{at}: expected a mapping")
+            raise InputError(f"{at}: expected a mapping")
         for key in ("K", "R", "t", "image_size"):
             if key not in entry:
-                raise ValueError(f"{at}: missing key '{key}'")
+                raise InputError(f"{at}: missing key '{key}'")
         cams.append(make_camera(entry.get("name", f"cam{i}"), entry["K"], entry.get("dist", [0] * 5),
                                 entry["R"], entry["t"], entry["image_size"], at))
     names = [c.name for c in cams]
     if len(set(names)) != len(names):
-        raise ValueError(f"{where}: camera names must be unique, got {names}")
+        raise InputError(f"{where}: camera names must be unique, got {names}")
     return Rig(tuple(cams))
 
 
@@ -204,9 +206,9 @@ def _read_opencv(path: Path) -> dict:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except cv2.error as exc:
-        raise ValueError(f"{path}: OpenCV could not parse this FileStorage file ({exc})") from exc
+        raise FileFormatError(f"{path}: OpenCV could not parse this FileStorage file ({exc})") from exc
     if not fs.isOpened():
-        raise ValueError(f"{path}: OpenCV could not open this FileStorage file")
+        raise FileFormatError(f"{path}: OpenCV could not open this FileStorage file")
     out = {}
     try:
         for name in fs.root().keys():
@@ -241,7 +243,7 @@ class _Entries:
         for path, entries in parts:
             for key, val in entries.items():
                 if key in self.values and not _same(self.values[key], val):
-                    raise ValueError(f"{path}: key '{key}' conflicts with the '{key}' of "
+                    raise InputError(f"{path}: key '{key}' conflicts with the '{key}' of "
                                      f"{self.source[key]} (rig files are merged key by key; a key "
                                      f"given twice must have the same value)")
                 self.values.setdefault(key, val)
@@ -257,15 +259,15 @@ class _Entries:
                          key=lambda n: self.files.index(self.source[n]))
         for other in present[1:]:
             if not _same(self.values[present[0]], self.values[other]):
-                raise ValueError(f"{self.source[other]}: key '{other}' conflicts with '{present[0]}' "
+                raise InputError(f"{self.source[other]}: key '{other}' conflicts with '{present[0]}' "
                                  f"of {self.source[present[0]]} (both give the same quantity)")
         if not present:
             if required:
-                raise ValueError(f"{self.label}: missing key {' / '.join(repr(n) for n in names)}")
+                raise InputError(f"{self.label}: missing key {' / '.join(repr(n) for n in names)}")
             return None, None
         name, val = present[0], self.values[present[0]]
         if not isinstance(val, np.ndarray):
-            raise ValueError(f"{self.source[name]}: key '{name}' is not a matrix or number")
+            raise InputError(f"{self.source[name]}: key '{name}' is not a matrix or number")
         return name, val
 
     def where(self, key) -> str:
@@ -284,7 +286,7 @@ def _rig_from_opencv(e: _Entries, image_size) -> Rig:
     if size is not None:
         image_size = _size(size, f"{e.where(key)}: key '{key}'")
     elif image_size is None:
-        raise ValueError(f"{e.label}: missing image size (key 'image_size' = [width, height], or "
+        raise InputError(f"{e.label}: missing image size (key 'image_size' = [width, height], or "
                          f"'image_width' and 'image_height')")
     else:
         image_size = _size(image_size, "image_size (from the frames)")
@@ -311,17 +313,17 @@ def _is_opencv(path: Path, text: str) -> bool:
 
 def _read_entries(path: Path) -> tuple[str, dict]:
     if not path.is_file():
-        raise FileNotFoundError(f"rig file not found: {path}")
+        raise MissingInput(f"rig file not found: {path}")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read rig file as text ({exc})") from exc
+        raise FileFormatError(f"{path}: cannot read rig file as text ({exc})") from exc
     if _is_opencv(path, text):
         return "opencv", _read_opencv(path)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({exc})") from exc
+        raise FileFormatError(f"{path}: not valid YAML ({exc})") from exc
     return "ours", data
 
 
@@ -337,12 +339,12 @@ def load_rig(path, *, image_size=None) -> Rig:
     """
     paths = [Path(path)] if isinstance(path, (str, os.PathLike)) else [Path(p) for p in path]
     if not paths:
-        raise ValueError("rig: expected a rig file or a non-empty list of rig files")
+        raise InputError("rig: expected a rig file or a non-empty list of rig files")
     parts = [(p, *_read_entries(p)) for p in paths]
     ours = [p for p, kind, _ in parts if kind == "ours"]
     if ours:
         if len(parts) > 1:
-            raise ValueError(f"{ours[0]}: our rig YAML holds a whole rig and cannot be merged with "
+            raise InputError(f"{ours[0]}: our rig YAML holds a whole rig and cannot be merged with "
                              f"other files; list only OpenCV FileStorage files")
         return _rig_from_ours(str(ours[0]), parts[0][2])
     return _rig_from_opencv(_Entries([(p, d) for p, _, d in parts]), image_size)

@@ -5,7 +5,9 @@ Per frame (thesis ch. 4-5): read -> rectify -> disparity -> mask -> hole fill ->
 points -> features -> seed_and_grow -> verify -> parameterise.  Results:
 
 * ``DIR/frames/NNN.npz``: each finished frame, written atomically as soon as it is done; on a
-  restart, frames already there (made with the same options) are kept and not recomputed;
+  restart, frames already there are kept and not recomputed when they were made with the same
+  options from the same input files (size and modification time of the frame's images, the rig,
+  the reference and the backgrounds); otherwise the frame is recomputed and the run says why;
 * ``DIR/capture.npz``: all finished frames assembled (capture.outputs, keys in capture/README.md);
 * ``DIR/diagnostics/NNN_{disparity,checker,density}.png``;
 * ``DIR/tables/``: per-frame counts (Table 6.1) and per-stage timings (Table 6.2) as txt/CSV,
@@ -14,6 +16,11 @@ points -> features -> seed_and_grow -> verify -> parameterise.  Results:
 A frame that fails (unreadable or wrong-size image, no cloth, too few features, an error in a
 stage) is reported with its file and reason, skipped, and listed in capture.npz
 ``failed_frames``/``failed_reasons``; the run goes on.
+
+DIR is written as one set (clothjax.output_folder): the run works in ``.DIR.staging`` beside it
+(a killed run's finished frames wait there for the next run) and swaps the complete set in at
+the end, holding a lock on DIR meanwhile. Bad input (a folder, a rig key, an image that every
+frame needs, DIR itself) is ``error: …`` and exit 2; ``--debug`` shows its traceback.
 """
 
 from __future__ import annotations
@@ -44,6 +51,8 @@ from capture.subpixel import reject_outliers, subpixel_refine
 from capture.tables import write_tables
 from capture.temporal import Tracks, advance, blend_static, filter_tracks, static_region, temporal_seeds
 from capture.verification import verify
+from clothjax.errors import InputError, cli_errors
+from clothjax.output_folder import ResultSet
 
 STAGES = ("read", "rectify", "disparity", "mask", "hole_fill", "subpixel", "points", "features", "matching",
           "verification", "parameterisation")
@@ -142,7 +151,7 @@ class CaptureRun:
         if options.cameras == 3 or (options.cameras is None and options.method == "sad"
                                     and len(capture.rig.cameras) >= 3):
             if len(capture.rig.cameras) < 3:
-                raise ValueError(f"{' + '.join(map(str, capture.rig_paths))}: cameras=3 needs a third rig "
+                raise InputError(f"{' + '.join(map(str, capture.rig_paths))}: cameras=3 needs a third rig "
                                  f"camera; the rig has {len(capture.rig.cameras)}")
             self.third = third_camera(self.rect, capture.rig.cameras[2])
         self.reference_features = detect_reference_features(capture.reference)
@@ -232,50 +241,108 @@ def frame_path(out: Path, number: int) -> Path:
     return out / "frames" / f"{number:03d}.npz"
 
 
-def _load_done(path: Path, signature: str) -> dict | None:
+def _stat(path: Path) -> list:
+    st = path.stat()
+    return [str(path), st.st_size, st.st_mtime_ns]
+
+
+def shared_inputs(capture: CaptureFolder) -> dict:
+    """What every frame's result depends on besides its own images: the rig and reference files
+    (size and modification time), the background images, metres_per_pixel and the stereo keys."""
+    return {"rig": [_stat(p) for p in capture.rig_paths], "reference": _stat(capture.reference_path),
+            "background": {name: _stat(Path(p)) for name, p in sorted(capture.background.items())},
+            "metres_per_pixel": capture.metres_per_pixel, "stereo": capture.stereo}
+
+
+def frame_inputs(capture: CaptureFolder, k: int, shared: dict) -> str:
+    """The key of frame k's inputs (JSON): its images' size and modification time, its time, and
+    :func:`shared_inputs`. A stored result is reused only when this key and the options match."""
+    images = [_stat(Path(capture.frame_paths[cam.name][k])) for cam in capture.rig.cameras]
+    return json.dumps({"images": images, "time": float(capture.frame_times[k]), **shared}, sort_keys=True)
+
+
+def _load_done(path: Path, signature: str, inputs: str) -> tuple[dict | None, str | None]:
+    """(the stored record, None) if ``path`` can be reused, else (None, why not; None if absent)."""
     if not path.is_file():
-        return None
+        return None, None
     try:
         rec = outputs.read_frame(path)
-    except ValueError as exc:
-        tqdm.write(f"warning: {exc}; recomputing that frame")
-        return None
-    return rec if str(rec.get("options", "")) == signature else None
+    except InputError as exc:
+        return None, f"{exc}; recomputing that frame"
+    if str(rec.get("options", "")) != signature:
+        return None, None                   # other options: recomputed as a matter of course
+    if str(rec.get("inputs", "")) != inputs:
+        return None, f"{path.name}: recomputed, its input files changed since it was made " \
+                     f"({_changed(str(rec.get('inputs', '')), inputs)})"
+    return rec, None
+
+
+def _changed(old: str, new: str) -> str:
+    try:
+        a, b = json.loads(old), json.loads(new)
+    except ValueError:
+        return "no record of its inputs"
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    if "images" in keys:
+        files = [n[0] for o, n in zip(a.get("images", []), b["images"]) if o != n]
+        return "images " + ", ".join(files) if files else "images"
+    return ", ".join(keys)
+
+
+OWNED = ("capture.npz", "frames", "diagnostics", "tables")   # what a run writes into its folder
 
 
 def run_capture(source, out=None, options: RunOptions = RunOptions(), *, diagnostics: bool = True,
                 progress: bool = True) -> dict:
     """Process every frame of a capture folder (or capture.yaml) into ``out`` (default
     ``<folder>/capture_out``).  Returns the run report (also written to tables/run_report.json):
-    counts and timings per frame, failed frames with reasons, output paths."""
-    if options.method not in ("sad", "sgbm"):
-        raise ValueError(f"method: expected 'sad' or 'sgbm', got {options.method!r}")
-    if options.interp not in ("geodesic", "capture_space"):
-        raise ValueError(f"interp: expected 'geodesic' or 'capture_space', got {options.interp!r}")
-    if options.subpixel not in ("opencv", "thesis"):
-        raise ValueError(f"subpixel: expected 'opencv' or 'thesis', got {options.subpixel!r}")
-    if options.cameras not in (None, 2, 3):
-        raise ValueError(f"cameras: expected 2, 3 or None (all the rig has), got {options.cameras!r}")
+    counts and timings per frame, failed frames with reasons, notes, output paths.
+
+    ``out`` is replaced as one set (clothjax.output_folder): the run works in
+    ``.<out>.staging`` beside it, which a killed or failed run leaves for the next run to reuse,
+    and holds a lock on it, so a second run on the same folder fails with OutputError."""
+    for name, value, allowed in (("method", options.method, ("sad", "sgbm")),
+                                 ("interp", options.interp, ("geodesic", "capture_space")),
+                                 ("subpixel", options.subpixel, ("opencv", "thesis")),
+                                 ("cameras", options.cameras, (None, 2, 3))):
+        if value not in allowed:
+            raise InputError(f"{name}: expected one of {allowed}, got {value!r}")
     if options.cameras == 3 and options.method != "sad":
-        raise ValueError(f"cameras=3 (multi-baseline SAD) needs method 'sad', got {options.method!r}")
+        raise InputError(f"cameras=3 (multi-baseline SAD) needs method 'sad', got {options.method!r}")
     capture = load_capture(source)
     out = Path(out) if out is not None else capture.root / "capture_out"
-    (out / "frames").mkdir(parents=True, exist_ok=True)
+    with ResultSet(out, owned=OWNED, seed=("frames", "diagnostics"), resume=True, what="capture.run") as rs:
+        if rs.recovered:
+            tqdm.write(f"note: {rs.recovered}")
+        report = _run_in(rs.stage, capture, options, diagnostics=diagnostics, progress=progress, final=rs.out)
+        rs.commit()
+    return report
+
+
+def _run_in(stage: Path, capture: CaptureFolder, options: RunOptions, *, diagnostics: bool, progress: bool,
+            final: Path) -> dict:
+    (stage / "frames").mkdir(parents=True, exist_ok=True)
     setup_t0 = time.perf_counter()
     run = CaptureRun(capture, options)
     setup_seconds = time.perf_counter() - setup_t0
     signature = options.signature()
-    records, failed, resumed = [], {}, []
+    shared = shared_inputs(capture)
+    records, failed, resumed, notes = [], {}, [], []
     frames_bar = tqdm(range(capture.n_frames), desc="frames", unit="frame", disable=not progress)
     for k in frames_bar:
         number = int(capture.frame_numbers[k])
-        path = frame_path(out, number)
-        done = _load_done(path, signature)
+        path = frame_path(stage, number)
+        inputs = frame_inputs(capture, k, shared)
+        done, why = _load_done(path, signature, inputs)
+        if why:
+            notes.append(f"frame {number}: {why}")
+            tqdm.write(f"note: frame {number}: {why}")
         if done is not None:
             records.append(done)
             resumed.append(number)
             run.remember(k, done)
             continue
+        path.unlink(missing_ok=True)
         with tqdm(total=len(STAGES), desc=f"frame {number:03d}", leave=False, disable=not progress) as bar:
             tm = _Timer(bar)
             try:
@@ -286,18 +353,20 @@ def run_capture(source, out=None, options: RunOptions = RunOptions(), *, diagnos
                 failed[number] = f"frame {number} ({capture.frame_paths[capture.rig.cameras[0].name][k]}): " \
                                  f"{type(exc).__name__} in stage '{tm.stage}': {exc}"
             else:
+                rec["inputs"] = np.array(inputs)
                 outputs.write_frame(path, rec)
                 records.append(rec)
                 run.remember(k, rec)
                 if diagnostics:
-                    write_frame_diagnostics(out / "diagnostics", f"{number:03d}", reference=capture.reference,
+                    write_frame_diagnostics(stage / "diagnostics", f"{number:03d}", reference=capture.reference,
                                             metres_per_pixel=capture.metres_per_pixel, **diag)
         if number in failed:
             tqdm.write(f"SKIPPED frame {number}: {failed[number]}")
+    _drop_stale(stage, {int(n) for n in capture.frame_numbers} - set(failed))
     data = outputs.assemble(records, rig=capture.rig, rect=run.rect, metres_per_pixel=capture.metres_per_pixel,
                             failed=failed)
-    outputs.write_capture(out / "capture.npz", data)
-    report = write_tables(out, data, setup_seconds=setup_seconds, resumed=resumed)
+    outputs.write_capture(stage / "capture.npz", data)
+    report = write_tables(stage, data, setup_seconds=setup_seconds, resumed=resumed, notes=notes, final=final)
     print(report["counts_text"])
     print(report["timing_text"])
     for text in report["warnings"]:
@@ -309,7 +378,16 @@ def run_capture(source, out=None, options: RunOptions = RunOptions(), *, diagnos
     return report
 
 
-def main(argv=None) -> int:
+def _drop_stale(stage: Path, keep: set[int]) -> None:
+    """Remove per-frame results and diagnostics of frames that are not (or no longer) stored."""
+    for folder, pattern in (("frames", "*.npz"), ("diagnostics", "*_*.png")):
+        for p in (stage / folder).glob(pattern):
+            head = p.stem.split("_")[0]
+            if head.isdigit() and int(head) not in keep:
+                p.unlink()
+
+
+def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m capture.run", description=__doc__.split("\n\n")[0])
     p.add_argument("source", help="capture folder or its capture.yaml")
     p.add_argument("--out", help="output folder (default <folder>/capture_out)")
@@ -331,17 +409,19 @@ def main(argv=None) -> int:
     p.add_argument("--no-shading-compensation", action="store_true",
                    help="run SIFT on the image as captured (default: shaded parts brightened first)")
     p.add_argument("--no-diagnostics", action="store_true", help="skip the PNGs")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     a = p.parse_args(argv)
     opts = RunOptions(method=a.method, interp=a.interp, subpixel=a.subpixel, min_disparity=a.min_disparity,
                       num_disparities=a.num_disparities, block_size=a.block_size,
                       reject_outliers=a.reject_outliers, cameras=a.cameras, temporal=a.temporal,
                       compensate_shading=not a.no_shading_compensation)
-    try:
-        report = run_capture(a.source, a.out, opts, diagnostics=not a.no_diagnostics)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    report = run_capture(a.source, a.out, opts, diagnostics=not a.no_diagnostics)
     return 1 if not report["frames"] else 0
+
+
+def main(argv=None) -> int:
+    """The command line; an input error is ``error: …`` and exit 2 (``--debug``: its traceback)."""
+    return cli_errors(_main, argv)
 
 
 if __name__ == "__main__":

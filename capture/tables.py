@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -53,10 +52,13 @@ def mask_area_warnings(frame_numbers, areas, max_change: float = MASK_AREA_CHANG
     return out
 
 
-def write_tables(out: Path, data: dict, *, setup_seconds: float = 0.0, resumed=()) -> dict:
+def write_tables(out: Path, data: dict, *, setup_seconds: float = 0.0, resumed=(), notes=(),
+                 final: Path | None = None) -> dict:
     """Table 6.1-like counts and Table 6.2-like timings from an assembled capture dict; written
-    to ``out/tables/{counts,timing}.{txt,csv}`` and ``run_report.json`` (with ``warnings``, see
-    ``mask_area_warnings``).  Returns the report."""
+    to ``out/tables/{counts,timing}.{txt,csv}`` and ``run_report.json`` (strict JSON, with
+    ``warnings`` (see ``mask_area_warnings``) and ``notes``: stored frames not reused, and why).
+    final: the folder ``out`` becomes when the run's set is swapped in (default ``out``).
+    Returns the report."""
     frames = [int(n) for n in data["frame_numbers"]]
     cnt = {k: data[f"count_{k}"] for k in outputs.COUNTS}
     c_header = ["Frame", "Visible area", "Initial features", "Matched features", "Verified features"]
@@ -94,8 +96,9 @@ def write_tables(out: Path, data: dict, *, setup_seconds: float = 0.0, resumed=(
         "setup_seconds": setup_seconds,
         "seconds_per_frame": [v[-1] for v in t_vals],
         "warnings": mask_area_warnings(frames, cnt["visible_area"]),
-        "capture_npz": str(out / "capture.npz"),
+        "notes": list(notes),
+        "capture_npz": str((final or out) / "capture.npz"),
     }
-    atomic.write_text(tables / "run_report.json", json.dumps(report, indent=2))
+    atomic.write_json(tables / "run_report.json", report, indent=2)
     report["counts_text"], report["timing_text"] = counts_text, timing_text
     return report

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_output
+from .errors import FileFormatError, MissingInput
 
 log = logging.getLogger(__name__)
 
@@ -205,15 +206,15 @@ def _obj_index(token: str, count: int, kind: str, where: str) -> int:
     try:
         i = int(token)
     except ValueError:
-        raise ValueError(f"{where}: {kind} index {token!r} is not an integer") from None
+        raise FileFormatError(f"{where}: {kind} index {token!r} is not an integer") from None
     if i > 0:
         i -= 1
     elif i < 0:
         i += count
     else:
-        raise ValueError(f"{where}: {kind} index 0 is invalid (OBJ indices start at 1)")
+        raise FileFormatError(f"{where}: {kind} index 0 is invalid (OBJ indices start at 1)")
     if not 0 <= i < count:
-        raise ValueError(f"{where}: {kind} index {token} refers past the {count} {kind}s defined so far")
+        raise FileFormatError(f"{where}: {kind} index {token} refers past the {count} {kind}s defined so far")
     return i
 
 
@@ -227,14 +228,15 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
     triangles). Normals, groups, materials and other statements are ignored.
     Vertices referenced by no textured face get NaN uv.
 
-    Raises FileNotFoundError for a missing file and ValueError (naming file and
-    line) for malformed lines, out-of-range indices, faces mixing textured and
+    Raises :class:`~clothjax.errors.MissingInput` (a FileNotFoundError) for a missing file
+    and :class:`~clothjax.errors.FileFormatError` (a ValueError, naming file and line) for
+    malformed lines, out-of-range indices, faces mixing textured and
     untextured corners, or a vertex given different ``vt`` values by different
     faces (a texture seam: per-vertex uv needs seams split into distinct vertices).
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"read_obj: no such file: {path}")
+        raise MissingInput(f"{path}: OBJ file not found" if not path.exists() else f"{path}: is a folder, expected an OBJ file")
     verts: list[list[float]] = []
     texcoords: list[list[float]] = []
     tris: list[tuple[int, int, int]] = []
@@ -251,28 +253,28 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
             if key in ("v", "vt"):
                 need = 3 if key == "v" else 2
                 if len(args) < need:
-                    raise ValueError(f"{where}: '{key}' needs at least {need} numbers, got {len(args)}")
+                    raise FileFormatError(f"{where}: '{key}' needs at least {need} numbers, got {len(args)}")
                 try:
                     vals = [float(a) for a in args[:need]]
                 except ValueError:
-                    raise ValueError(f"{where}: '{key}' has a non-numeric coordinate in {args[:need]}") from None
+                    raise FileFormatError(f"{where}: '{key}' has a non-numeric coordinate in {args[:need]}") from None
                 if not all(np.isfinite(vals)):
-                    raise ValueError(f"{where}: '{key}' has a non-finite coordinate {vals}")
+                    raise FileFormatError(f"{where}: '{key}' has a non-finite coordinate {vals}")
                 (verts if key == "v" else texcoords).append(vals)
             elif key == "f":
                 if len(args) < 3:
-                    raise ValueError(f"{where}: face needs at least 3 corners, got {len(args)}")
+                    raise FileFormatError(f"{where}: face needs at least 3 corners, got {len(args)}")
                 corners = []
                 for corner in args:
                     fields = corner.split("/")
                     if len(fields) > 3 or fields[0] == "":
-                        raise ValueError(f"{where}: malformed face corner {corner!r}")
+                        raise FileFormatError(f"{where}: malformed face corner {corner!r}")
                     vi = _obj_index(fields[0], len(verts), "vertex", where)
                     has_vt = len(fields) >= 2 and fields[1] != ""
                     if textured is None:
                         textured = has_vt
                     elif has_vt != textured:
-                        raise ValueError(
+                        raise FileFormatError(
                             f"{where}: face corner {corner!r} {'has' if has_vt else 'lacks'} a texture "
                             f"index unlike earlier faces; all faces must have vt or none"
                         )
@@ -281,7 +283,7 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
                         t = tuple(texcoords[ti])
                         prev = uv_of.setdefault(vi, t)
                         if prev != t:
-                            raise ValueError(
+                            raise FileFormatError(
                                 f"{where}: vertex {vi + 1} has texture coordinate {t} here but {prev} "
                                 f"at line {uv_line[vi]}; per-vertex uv is required (seams must be split "
                                 f"into distinct vertices)"
@@ -291,7 +293,7 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
                 for k in range(1, len(corners) - 1):  # triangle fan; a quad gives two triangles
                     tris.append((corners[0], corners[k], corners[k + 1]))
     if not verts:
-        raise ValueError(f"{path}: no vertices ('v' lines) found")
+        raise FileFormatError(f"{path}: no vertices ('v' lines) found")
     x = np.asarray(verts, dtype=np.float64)
     faces = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
     uv = None

@@ -208,12 +208,23 @@ def load_obj_mesh(path) -> Mesh:
     """Load a triangle mesh with per-vertex texture coordinates from an OBJ file.
 
     The ``vt`` coordinates (in metres) are the (u,v) rest layout; the ``v`` positions
-    become ``x_rest``. Faces must reference one ``vt`` per vertex.
+    become ``x_rest``. Faces must reference one ``vt`` per vertex. Raises ``MissingInput`` or
+    ``FileFormatError`` (clothjax.errors) naming the file, and its line where there is one.
     """
+    from .errors import FileFormatError
     from .export import read_obj
 
     x, faces, uv = read_obj(path)
     if uv is None:
-        raise ValueError(f"{path}: the OBJ has no texture coordinates (vt); clothjax needs "
-                         "per-vertex (u,v) in metres as the rest state")
-    return mesh_from_arrays(uv, faces, x_rest=x, name=str(path))
+        raise FileFormatError(f"{path}: the OBJ has no texture coordinates (vt); clothjax needs "
+                              "per-vertex (u,v) in metres as the rest state")
+    if len(faces) == 0:
+        raise FileFormatError(f"{path}: no faces ('f' lines); expected a triangle mesh")
+    unused = np.flatnonzero(~np.all(np.isfinite(uv), axis=1))
+    if unused.size:
+        raise FileFormatError(f"{path}: vertex {int(unused[0]) + 1} ({unused.size} in all) is used by no face, "
+                              f"so it has no (u,v); expected every 'v' in a face")
+    try:
+        return mesh_from_arrays(uv, faces, x_rest=x, name=str(path))
+    except ValueError as exc:          # degenerate triangles and the like, named by mesh_from_arrays
+        raise FileFormatError(str(exc)) from exc

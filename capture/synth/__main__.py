@@ -6,6 +6,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from clothjax.errors import cli_errors
+from clothjax.output_folder import check_output_folder
+
 from capture.synth.scene import make_synthetic_capture
 from capture.synth.surfaces import MOTIONS
 
@@ -20,7 +23,7 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m capture.synth", description="Write a synthetic cloth capture "
                                 "folder (capture/README.md format) with ground_truth.npz.")
     p.add_argument("out", help="output folder (created)")
@@ -36,14 +39,21 @@ def main(argv=None) -> int:
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise std, grey levels")
     p.add_argument("--fps", type=float, default=10.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     a = p.parse_args(argv)
     if a.frames < 1:
         p.error("--frames must be >= 1")
+    check_output_folder(a.out)
     out = make_synthetic_capture(a.out, motion=a.motion, frames=a.frames, size=a.size, cameras=a.cameras,
                                  blur=a.blur, seed=a.seed, noise=a.noise, fps=a.fps,
                                  lighting=a.lighting)
     print(f"wrote synthetic capture to {out}")
     return 0
+
+
+def main(argv=None) -> int:
+    """The command line; an input error is ``error: …`` and exit 2 (``--debug``: its traceback)."""
+    return cli_errors(_main, argv)
 
 
 if __name__ == "__main__":
