@@ -1,6 +1,6 @@
 # Two entry points for a fresh machine (see README.md):
 #   make demo   runs the main job on bundled example data
-#   make test   runs the full test suite
+#   make test   checks the import layers (.importlinter), then runs the full test suite
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -18,6 +18,7 @@ demo: venv
 	$(BIN)/python -m fitting.demo --out results/demo
 
 test: venv
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q --durations=15 tests
 
 bench: venv

@@ -8,7 +8,7 @@ On a synthetic capture made by ``fitting.synthetic`` with ``render:`` (``truth_r
 
 * pair strain (ppm): over random pairs of verified features more than 10 cm apart in (u,v),
   mean(|x_i - x_j| / |X(uv_i) - X(uv_j)|) - 1, with x the captured points and X the true
-  rollout at the captured (u,v) (barycentric on the rest mesh, as ``fitting.observe``). A
+  rollout at the captured (u,v) (barycentric on the rest mesh, as ``fitting.model.observe``). A
   negative value is a captured cloth smaller than the true one, which a fit reads as less
   strain (a stiffer k_stretch); gravity strains the demo's cloth by 0.5-0.7 %. Also with the
   true (u,v) at each feature's capture pixel (the 3D error alone) and with the true point
@@ -35,7 +35,7 @@ PAIRS, MIN_UV_DISTANCE, DENSE, EDGE = 30_000, 0.10, 20_000, 8
 
 
 def _truth_at(rollout, k, uv):
-    from fitting.observe import barycentric
+    from fitting.model.observe import barycentric
 
     b = barycentric(rollout["uv"], rollout["faces"], uv, tolerance=2e-3)
     out = np.full((len(uv), 3), np.nan)

@@ -67,9 +67,9 @@ def main(argv=None) -> int:
     from capture.run import main as capture_main
     from fitting.config import load_config
     from fitting.optimise import best_run, run_fit
-    from fitting.problem import build_problem
-    from fitting.run import prepare
-    from fitting.synthetic import load_truth, write_synthetic
+    from fitting.model.problem import build_problem
+    from fitting.pipeline import prepare
+    from fitting.synthetic.truth import load_truth, write_synthetic
 
     data = Path(a.data)
     truth_cfg = load_truth(EXAMPLE / "truth.yaml")

@@ -53,7 +53,7 @@ def _scene(kind: str) -> dict:
 
 def truth_config(kind, *, patches, frames, fps, dt, constants=FABRIC, noise_mm=0.0, per_frame=400, seed=0,
                  render=None):
-    from fitting.synthetic import TruthConfig
+    from fitting.synthetic.truth import TruthConfig
 
     d = {"name": f"{kind}", "cloth": {"size": list(SIZE), "patches": list(patches)}, **_scene(kind),
          "constants": dict(constants), "simulation": {"dt": dt, "cg_tol": 1e-9},
@@ -63,7 +63,7 @@ def truth_config(kind, *, patches, frames, fps, dt, constants=FABRIC, noise_mm=0
 
 
 def synth(folder: Path, truth) -> Path:
-    from fitting.synthetic import write_synthetic
+    from fitting.synthetic.truth import write_synthetic
 
     if not (folder / "truth.json").is_file():
         write_synthetic(truth, folder, progress=False)
@@ -91,10 +91,10 @@ def fabric_config(kind, capture: Path, out: Path, *, patches, dt, init=None, los
 
 
 def fit(cfg, truth=FABRIC) -> dict:
-    from fitting.run import fit as run_fit
+    from fitting.pipeline import fit as run_fit
 
     t = time.time()
-    doc = run_fit(cfg, progress=False, write=False)
+    doc = run_fit(cfg, progress=False, write=False).doc
     row = {"seconds": time.time() - t, "converged": doc["converged"], "reason": doc["stop_reason"],
            "steps": sum(s["steps"] for s in doc["optimiser"]["starts"][0]["stages"]),
            "residual_mm": {k: v["rms_mm"] for k, v in doc["residuals"].items()}, "constants": {}}
@@ -204,7 +204,7 @@ def target7(out: Path) -> dict:
 def _trajectory_rms(truth_cfg, constants: dict, dt: float) -> float:
     """RMS (mm) over frames and vertices of the swing simulated with ``constants`` at ``dt``
     against the truth."""
-    from fitting.synthetic import simulate_truth
+    from fitting.synthetic.truth import simulate_truth
 
     ref = simulate_truth(truth_cfg)
     sim_cfg = truth_cfg.model_copy(update={"constants": dict(constants),
@@ -233,7 +233,7 @@ def target6(out: Path) -> dict:
     import jax.numpy as jnp
 
     from fitting.optimise import residuals_and_jacobian, rollout_at
-    from fitting.run import prepare
+    from fitting.pipeline import prepare
 
     truth = truth_config("swing", patches=(24, 24), frames=21, fps=40, dt=0.005, noise_mm=0.5, per_frame=1500)
     cap = synth(out / "data" / "t6_swing24", truth)
@@ -268,12 +268,9 @@ def main(argv=None) -> int:
     ap.add_argument("--parts", default="1,2,3,4,5,6")
     ap.add_argument("--out", default="results/bench/fitting")
     a = ap.parse_args(argv)
-    import jax
+    from clothjax.runtime import setup_jax
 
-    jax.config.update("jax_enable_x64", True)
-    from fitting.run import enable_compilation_cache
-
-    enable_compilation_cache()
+    setup_jax()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     for p in [int(x) for x in a.parts.split(",")]:

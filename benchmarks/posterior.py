@@ -12,7 +12,7 @@ fitted frames at 20 fps, and fitted by backward Euler at 5 ms (120 steps per rol
 fit from the truth:
 
 Walkers are shared over ``--devices`` host devices (default one per core:
-:mod:`fitting.devices`).
+:mod:`clothjax.runtime`).
 
 1. the ensemble's one compiled call: half the walkers evaluated as ``jax.lax.map`` (a loop)
    against ``jax.vmap``, the median seconds of three calls after the compile;
@@ -40,8 +40,8 @@ SEVEN = ("k_stretch", "k_shear", "k_bend", "d_stretch", "d_shear", "d_bend", "k_
 def proxy(folder: Path, patches: int):
     from clothjax.params import TABLE_3_1
     from fitting.config import parse_config
-    from fitting.run import prepare
-    from fitting.synthetic import TruthConfig, write_synthetic
+    from fitting.pipeline import prepare
+    from fitting.synthetic.truth import TruthConfig, write_synthetic
 
     size = [0.63, 0.67]
     scene = {"gravity": [0, 9.81, 0], "handles": [{"uv": [0, 0], "radius": 0.01, "fixed": True},
@@ -77,18 +77,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
 
-    import jax
+    from clothjax.runtime import setup_jax
 
-    from fitting.devices import configure_cpu
-
-    configure_cpu(n=a.devices)
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(split=True, n=a.devices)
 
     from fitting.config import NutsConfig, PosteriorConfig
     from fitting.optimise import best_run, run_fit
-    from fitting.posterior import analyse, sample_posterior
-    from fitting.posterior_density import build_density, ensemble_log_prob, laplace_in_coordinates, with_coordinates
-    from fitting.uncertainty import pinv_or_nan
+    from fitting.posterior.sampling import analyse, sample_posterior
+    from fitting.posterior.density import build_density, ensemble_log_prob, laplace_in_coordinates, with_coordinates
+    from fitting.optimise import pinv_or_nan
 
     out = {"patches": a.patches, "walkers": a.walkers, "budget_s": a.budget_s, "device": jax.default_backend(),
            "devices": jax.local_device_count()}

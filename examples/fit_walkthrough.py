@@ -40,9 +40,9 @@ import numpy as np  # noqa: E402
 
 from fitting.config import load_config  # noqa: E402
 from fitting.optimise import best_run, residuals_and_jacobian, run_fit  # noqa: E402
-from fitting.run import prepare  # noqa: E402
-from fitting.synthetic import load_truth, write_synthetic  # noqa: E402
-from fitting.uncertainty import gauss_newton  # noqa: E402
+from fitting.pipeline import prepare  # noqa: E402
+from fitting.synthetic.truth import load_truth, write_synthetic  # noqa: E402
+from fitting.optimise import gauss_newton  # noqa: E402
 
 QUICK = os.environ.get("WALKTHROUGH_QUICK", "") not in ("", "0")
 HERE = Path("examples/swing") if Path("examples/swing").is_dir() else Path(__file__).parent / "swing"

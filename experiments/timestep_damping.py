@@ -23,7 +23,7 @@
 # 5. Transfer: constants fitted at h1 simulated at h2, trajectory RMS against the truth; then
 #    the remedy d + k·h1 − k·h2, and the low-dissipation integrator.
 # 6. Calibration: simulation-based calibration of the Laplace intervals and of emcee on a
-#    tiny problem (:mod:`fitting.sbc`), with the fitter's own initial state placed from frame
+#    tiny problem (:mod:`fitting.posterior.sbc`), with the fitter's own initial state placed from frame
 #    0's data and with the truth's (frame 0's noisy features left out).
 #
 # The fits, transfers, posteriors and calibration replicates are independent jobs run
@@ -117,8 +117,8 @@ def fabric(base: dict, folder: Path, h: float, integrator: str, truth: dict, cfg
 
 def _problem(folder: Path, base: dict, h: float, integrator: str, truth: dict, cfg: dict, n_steps: int):
     from fitting.config import parse_config
-    from fitting.posterior_steps import one_step_per_frame
-    from fitting.run import prepare
+    from fitting.posterior.steps import one_step_per_frame
+    from fitting.pipeline import prepare
 
     fc = parse_config(fabric(base, folder, h, integrator, truth, cfg), source=folder / "fabric.yaml")
     _, scene, free, problem, windows = prepare(fc)
@@ -133,11 +133,11 @@ def n_steps_for(cfg: dict) -> int:
 def fit_job(folder: str, scene: str, h_ms: float, integrator: str, cfg: dict) -> dict:
     """Fit the seven constants at step h with ``integrator``: values, standard errors (σ
     known), loss, converged, and the Laplace covariance of θ = log c."""
-    import jax
+    from clothjax.runtime import setup_jax
 
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(cache=False)                  # a worker process's JAX
     from fitting.optimise import best_run, run_fit
-    from fitting.uncertainty import pinv_or_nan
+    from fitting.optimise import pinv_or_nan
 
     truth = _truth(folder)
     _, base = scene_dicts(scene, cfg, truth)
@@ -160,9 +160,9 @@ def fit_job(folder: str, scene: str, h_ms: float, integrator: str, cfg: dict) ->
 def transfer_job(folder: str, scene: str, integrator: str, sets: dict, cfg: dict) -> dict:
     """Trajectory RMS (mm, every vertex and frame) against the truth of each constant set
     (name → {"h1_ms", "values"}) simulated at every h2 with ``integrator``."""
-    import jax
+    from clothjax.runtime import setup_jax
 
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(cache=False)                  # a worker process's JAX
     import jax.numpy as jnp
 
     from fitting.optimise import rollout_at
@@ -187,12 +187,12 @@ def transfer_job(folder: str, scene: str, integrator: str, sets: dict, cfg: dict
 def posterior_job(folder: str, scene: str, h_ms: float, fit: dict, cfg: dict, h5: str) -> dict:
     """emcee on the posterior at step h (backward Euler), started from the fit's Laplace;
     the chain in ``h5`` (resumed if it is there)."""
-    import jax
+    from clothjax.runtime import setup_jax
 
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(cache=False)                  # a worker process's JAX
     from fitting.config import PosteriorConfig
-    from fitting.posterior import sample_posterior
-    from fitting.posterior_density import build_density
+    from fitting.posterior.sampling import sample_posterior
+    from fitting.posterior.density import build_density
 
     truth = _truth(folder)
     _, base = scene_dicts(scene, cfg, truth)
@@ -217,13 +217,13 @@ def _truth(folder) -> dict:
 
 # %%
 def main(argv=None) -> dict:
-    import jax
+    from clothjax.runtime import setup_jax
 
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(cache=False)                  # a worker process's JAX
     from clothjax.params import TABLE_3_1
-    from fitting import sbc
+    from fitting.posterior import sbc
     from fitting.jobs import run_jobs
-    from fitting.synthetic import TruthConfig, write_synthetic
+    from fitting.synthetic.truth import TruthConfig, write_synthetic
 
     p = argparse.ArgumentParser(description=__doc__ or STUDY)
     p.add_argument("--quick", action="store_true", help="tiny settings: checks the study runs")

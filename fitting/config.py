@@ -4,7 +4,7 @@ YAML is parsed here and nowhere else. :func:`load_config` turns the file into a
 :class:`FitConfig` of frozen pydantic models; an unknown key, a wrong type or a bad value
 raises :class:`ConfigError` naming the file, the key path (``fit.parameters.k_bend.init``)
 and what was expected. Checks that need the capture (frames it lacks, handles off the cloth)
-are made when the scene is built (:mod:`fitting.scene`), with the same error type.
+are made when the scene is built (:mod:`fitting.model.scene`), with the same error type.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import yaml
 from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PositiveInt, ValidationError,
                       field_validator, model_validator)
 
+from clothjax.errors import InputError
 from clothjax.params import PARAM_FIELDS, TABLE_3_1
 
 FITTABLE = PARAM_FIELDS
@@ -26,7 +27,7 @@ DEFAULT_FREE = ("k_stretch", "k_shear", "k_bend", "d_stretch", "d_shear", "d_ben
 """The seven constants freed when ``fit.parameters`` is not given."""
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A bad ``fabric.yaml`` (or truth file): the message names the file and the key path."""
 
 
@@ -77,7 +78,7 @@ class HandleConfig(_Frozen):
     capture`` (along the captured positions of its (u,v), linear in time) or ``trajectory``
     ([[t, x, y, z], ...], world metres: the handle is translated along it). ``smoothing``: for
     ``follow: capture``, the thin plate's weight when the handle's positions are placed from each
-    frame (:mod:`fitting.placement`), smaller than ``initial_state.smoothing`` so that a pulled
+    frame (:mod:`fitting.model.placement`), smaller than ``initial_state.smoothing`` so that a pulled
     corner is not smoothed away."""
 
     name: str | None = None
@@ -160,14 +161,13 @@ class CorrectionConfig(_Frozen):
 
 
 class InitialStateConfig(_Frozen):
-    """``initial_state``: from the first fitted frame of the capture; ``velocity`` ``zero`` or
+    """``initial_state``: placed from the first fitted frame of the capture; ``velocity`` ``zero`` or
     ``finite_difference`` (frames 0-1); ``correction``: null or a :class:`CorrectionConfig`;
     ``smoothing``: the thin plate's weight when vertices are placed from a frame's samples,
-    relative to the data's weight per vertex (:mod:`fitting.placement`); ``strain_weight``:
+    relative to the data's weight per vertex (:mod:`fitting.model.placement`); ``strain_weight``:
     the weight of the placed cloth's stretch and shear against the data (≥ 0; 0: the thin
     plate alone), so that (u,v) errors along the surface do not pre-strain the initial state."""
 
-    source: Literal["capture"] = "capture"
     velocity: Literal["zero", "finite_difference"] = "zero"
     correction: CorrectionConfig | None = None
     smoothing: PositiveFloat = 1.0
@@ -323,7 +323,7 @@ class PosteriorConfig(_Frozen):
     every key: ``fitting/README.md``, "Posteriors"). ``sampler`` emcee, nuts or both;
     ``prior`` log-uniform or uniform within each constant's ``bounds`` (required);
     ``parameterisation`` of emcee's coordinates (``log`` of the constants or their ``linear``
-    values); ``moves``, emcee's proposals (:data:`fitting.posterior_emcee.MOVES`); ``noise`` ``fixed`` (σ as configured), ``estimated`` (the fit's s²) or ``sampled``
+    values); ``moves``, emcee's proposals (:data:`fitting.posterior.emcee.MOVES`); ``noise`` ``fixed`` (σ as configured), ``estimated`` (the fit's s²) or ``sampled``
     (a scale s on every σ, log-uniform in ``noise_bounds``); the stopping rule: N > ``tau_factor``·τ
     with τ changed by < ``tau_rtol`` between checks every ``check_every`` steps, at most
     ``max_steps``; ``runs`` independent ensembles (R̂ across them); ``ensemble``: how one compiled

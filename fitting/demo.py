@@ -27,19 +27,16 @@ def main(argv=None) -> int:
     ap.add_argument("--example", default=str(EXAMPLE), help="folder with truth.yaml and fabric.yaml")
     a = ap.parse_args(argv)
 
-    import jax
+    from clothjax.runtime import setup_jax
 
-    from .devices import configure_cpu
-
-    configure_cpu(split=False)              # before JAX's backend starts
-    jax.config.update("jax_enable_x64", True)
+    setup_jax()                             # before JAX's backend starts
     from capture.run import main as capture_main
 
-    from .config import load_config
-    from .run import enable_compilation_cache, fit, print_summary
-    from .synthetic import load_truth, write_synthetic
+    from fitting.config import load_config
+    from fitting.pipeline import fit
+    from fitting.report.summary import print_summary
+    from fitting.synthetic import load_truth, write_synthetic
 
-    enable_compilation_cache()
     out, example = Path(a.out), Path(a.example)
     data = out / "data"
     if not (data / "truth.json").is_file():
@@ -56,7 +53,7 @@ def main(argv=None) -> int:
     cfg = cfg.model_copy(update={"capture": cfg.capture.model_copy(update={"path": (data / "capture_out").resolve()}),
                                  "output": (out / "fit").resolve()})
     print(f"[3/3] python -m fitting.run {example / 'fabric.yaml'} (capture and output under {out})")
-    doc = fit(cfg)
+    doc = fit(cfg).doc
     print_summary(doc, cfg.output_dir)
     truth = json.loads((data / "truth.json").read_text())
     print(f"\nrecovered (fit at dt = {cfg.simulation.dt} s) against the truth (simulated at dt = {truth['dt']} s):")

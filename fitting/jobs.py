@@ -13,25 +13,18 @@ go on. ``fn`` must be importable by the workers (a module-level function).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import traceback
 from pathlib import Path
 from typing import Callable
 
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+from clothjax.atomic import write_text
 
 
 def _run_one(fn: Callable, name: str, kwargs: dict, folder: str) -> str:
     """Run one job in a worker and write its result file; returns ``name``."""
     folder = Path(folder)
     result = fn(**kwargs)
-    _write_atomic(folder / f"{name}.json", json.dumps(result, indent=1, allow_nan=True))
+    write_text(folder / f"{name}.json", json.dumps(result, indent=1, allow_nan=True))
     err = folder / f"{name}.error.txt"
     if err.exists():
         err.unlink()
@@ -92,7 +85,7 @@ def run_jobs(fn: Callable, jobs: dict[str, dict], folder: Path, *, scheduler: st
                         fut.result()
                         status = "done"
                     except Exception as exc:  # noqa: BLE001 - any job failure is recorded, the rest go on
-                        _write_atomic(folder / f"{name}.error.txt",
+                        write_text(folder / f"{name}.error.txt",
                                       "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
                         status = f"FAILED ({type(exc).__name__}: {exc})"
                     if progress:

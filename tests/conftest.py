@@ -8,10 +8,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # backend; test subprocesses inherit it.
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-# The command-line runs' XLA:CPU settings (fitting.devices): the classic emitters, which
+# The command-line runs' XLA:CPU settings (clothjax.runtime): the classic emitters, which
 # compile a rollout in about half the time, and two host devices, so that the posterior's
 # walkers are shared over devices as they are there; every other program runs on the first.
-from fitting.devices import configure_cpu  # noqa: E402
+from clothjax.runtime import configure_cpu  # noqa: E402
 
 configure_cpu(n=2)
 

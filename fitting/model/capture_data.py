@@ -14,7 +14,7 @@ import numpy as np
 
 from capture.outputs import read_capture
 
-from .config import CaptureConfig, ConfigError, FrameRange
+from fitting.config import CaptureConfig, ConfigError, FrameRange
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,9 @@ from matplotlib.tri import Triangulation
 
 @dataclass(frozen=True)
 class Barycentric:
-    """``tri`` (M,) rest triangle of each kept point, ``vertices`` (M, 3) its corners,
-    ``weights`` (M, 3) barycentric weights, ``kept`` (P,) bool over the input points."""
+    """``vertices`` (M, 3) the corners of each kept point's rest triangle, ``weights`` (M, 3)
+    its barycentric weights, ``kept`` (P,) bool over the input points."""
 
-    tri: np.ndarray
     vertices: np.ndarray
     weights: np.ndarray
     kept: np.ndarray
@@ -83,7 +82,7 @@ def barycentric(uv: np.ndarray, faces: np.ndarray, points_uv: np.ndarray, *, tol
     w = _weights(uv[faces[tri_k]], p[kept])
     w = np.clip(w, 0.0, 1.0)
     w /= w.sum(axis=1, keepdims=True)
-    return Barycentric(tri=tri_k, vertices=faces[tri_k], weights=w, kept=kept)
+    return Barycentric(vertices=faces[tri_k], weights=w, kept=kept)
 
 
 def _border_triangles(faces: np.ndarray, n: int) -> np.ndarray:

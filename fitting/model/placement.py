@@ -6,7 +6,7 @@ The positions X (n, 3) of the grid mesh minimise
 
 where each sample s (a dense-map pixel or a verified feature) with rest coordinates (u,v)
 observes the barycentric combination Σ_a w_sa X_a of its rest triangle (the fit's own
-observation map, :mod:`fitting.observe`), and D holds the grid's second differences along u,
+observation map, :mod:`fitting.model.observe`), and D holds the grid's second differences along u,
 along v and across (the discrete thin plate, which vanishes on any affine placement). It is a
 sparse linear least-squares problem; ρ is Huber's, by iteratively reweighted least squares
 with σ from the residuals' median absolute deviation, never below ``noise`` (the data's stated
@@ -43,7 +43,7 @@ import scipy.sparse.linalg as spla
 
 from clothjax.stretch_shear import uv_weights
 
-from .observe import barycentric
+from fitting.model.observe import barycentric
 
 HUBER = 2.0
 """Huber threshold, in units of the residuals' robust σ."""

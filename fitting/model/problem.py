@@ -7,10 +7,10 @@ per term and observation, the error divided by that term's noise scale σ and sc
 √weight:
 
 * features: Σ_a w_a x_a(t_k) − xyz, the simulated position of each verified feature's
-  (u,v) (:mod:`fitting.observe`) minus its captured position;
+  (u,v) (:mod:`fitting.model.observe`) minus its captured position;
 * dense: the same for pixels of the dense (u,v)/points maps, sampled on a (u,v) lattice;
 * geometry: p − q(p), the offset of each sampled captured point from the simulated surface,
-  with no use of (u,v) (:mod:`fitting.geometry`).
+  with no use of (u,v) (:mod:`fitting.model.geometry`).
 
 A robust loss ρ (Huber or Cauchy) rescales each observation's 3-vector r to
 r·√(2ρ(|r|))/|r|, so ½‖r‖² = ρ(|r|) (the square-rooted form Gauss–Newton methods use).
@@ -21,8 +21,6 @@ so an optimiser rejects the step that led there.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -31,66 +29,16 @@ from jaxtyping import Array, Float, Int
 
 import clothjax as cj
 
-from .config import FitConfig, ParameterConfig
-from .geometry import surface_offsets
-from .observe import barycentric, observe
-from .scene import Scene
+from fitting.config import FitConfig
+from fitting.model.geometry import surface_offsets
+from fitting.model.observe import barycentric, observe
+from fitting.model.parameters import FreeParameters
+from fitting.model.scene import Scene
 
 FAILED_RESIDUAL = 1e4
 """Residual (in σ units) of every observation when the rollout fails."""
 
 TERMS = ("features", "dense", "geometry")
-
-
-@dataclass(frozen=True)
-class FreeParameters:
-    """The free part of θ: constant ``names``, whether each is fitted in ``log``, its
-    ``init`` and ``lower``/``upper`` bounds (natural units; ±inf where unbounded), and the
-    number of correction coefficients ``n_correction`` (mm, after the constants)."""
-
-    names: tuple[str, ...]
-    log: tuple[bool, ...]
-    init: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    n_correction: int = 0
-
-    @classmethod
-    def from_specs(cls, specs: dict[str, ParameterConfig], n_correction: int = 0) -> "FreeParameters":
-        free = [(k, s) for k, s in specs.items() if s.fixed is None]
-        return cls(names=tuple(k for k, _ in free), log=tuple(s.log for _, s in free),
-                   init=np.array([s.init for _, s in free], float),
-                   lower=np.array([s.bounds[0] if s.bounds else 0.0 for _, s in free], float),
-                   upper=np.array([s.bounds[1] if s.bounds else np.inf for _, s in free], float),
-                   n_correction=n_correction)
-
-    @property
-    def size(self) -> int:
-        return len(self.names) + self.n_correction
-
-    def _forward(self, values):
-        return np.array([np.log(v) if lg else v for v, lg in zip(values, self.log)], float)
-
-    def to_theta(self, values: np.ndarray, correction: np.ndarray | None = None) -> np.ndarray:
-        """θ from natural values of the constants (and correction coefficients, mm)."""
-        c = np.zeros(self.n_correction) if correction is None else np.ravel(correction)
-        return np.concatenate([self._forward(np.asarray(values, float)), c])
-
-    def values(self, theta) -> np.ndarray:
-        """The constants' natural values from θ."""
-        th = np.asarray(theta, float)[:len(self.names)]
-        return np.array([np.exp(t) if lg else t for t, lg in zip(th, self.log)])
-
-    def theta_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Box bounds on θ (±inf where none; correction coefficients are unbounded)."""
-        with np.errstate(divide="ignore"):
-            lo = self._forward(self.lower)
-            hi = self._forward(self.upper)
-        pad = np.full(self.n_correction, np.inf)
-        return np.concatenate([lo, -pad]), np.concatenate([hi, pad])
-
-    def theta0(self) -> np.ndarray:
-        return self.to_theta(self.init)
 
 
 class Observations(eqx.Module):

@@ -1,12 +1,12 @@
 """The simulated scene of a fit: mesh, model, initial state, handles and the frame grid.
 
 Built from a :class:`~fitting.config.FitConfig` and the selected
-:class:`~fitting.capture_data.CaptureData`:
+:class:`~fitting.model.capture_data.CaptureData`:
 
 * the mesh is a grid of ``cloth.patches`` over the (u,v) rectangle ``uv_origin`` +
   ``cloth.size``, so a captured (u,v) is a rest coordinate of the simulated cloth;
 * the initial state is placed from the first fitted frame's dense map
-  (:mod:`fitting.placement`), its velocity zero or the finite difference to the next frame;
+  (:mod:`fitting.model.placement`), its velocity zero or the finite difference to the next frame;
 * handles become pins (``fixed``) or scripted vertices (:class:`clothjax.Control`) moved along
   the capture's positions at their (u,v) (``follow: capture``) or along a ``trajectory``;
 * the rollout starts at the first fitted frame's time t₀ and outputs frames every
@@ -21,9 +21,9 @@ import numpy as np
 
 import clothjax as cj
 
-from .capture_data import CaptureData, FrameData
-from .config import ClothConfig, ConfigError, FitConfig, HandleConfig, SceneConfig
-from .placement import place_frame
+from fitting.model.capture_data import CaptureData, FrameData
+from fitting.config import ClothConfig, ConfigError, FitConfig, HandleConfig, SceneConfig
+from fitting.model.placement import place_frame
 
 GRID_TOLERANCE = 1e-3
 """Largest mismatch between a frame time and the simulation's frame grid, in frame intervals."""
@@ -165,7 +165,7 @@ def _frame_samples(f: FrameData) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _placer(cfg: FitConfig, mesh: cj.Mesh, smoothing: float | None = None):
-    """``place(frame) -> (X (n, 3), seen (n,))``: :func:`~fitting.placement.place_frame` with
+    """``place(frame) -> (X (n, 3), seen (n,))``: :func:`~fitting.model.placement.place_frame` with
     ``smoothing`` (default: ``initial_state.smoothing`` and ``strain_weight``; given: a handle's,
     without the strain term)."""
     from matplotlib.tri import Triangulation

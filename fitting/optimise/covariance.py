@@ -16,8 +16,9 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from .optimise import residuals_and_jacobian
-from .problem import FreeParameters, Problem
+from fitting.optimise.solvers import residuals_and_jacobian
+from fitting.model.parameters import FreeParameters
+from fitting.model.problem import Problem
 
 WELL, WEAK = 0.1, 1.0
 """Relative standard errors below WELL are "well determined", above WEAK "not determined"."""
@@ -63,8 +64,9 @@ def pinv_or_nan(A: np.ndarray, **pinv_kw) -> np.ndarray:
 def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=None) -> dict:
     """The uncertainty summary at θ (JSON-able): per-constant value, SE, relative SE, 95 %
     interval, verdict and ``at_bound`` ("lower", "upper" or None); the correlation matrix; the eigen-decomposition of the constants'
-    information matrix; N, p, s² and the condition number. ``r`` and ``J`` at θ over the whole
-    window are computed if not given."""
+    information matrix; N, p, s² and the condition number; and ``cov_theta`` (p, p), the
+    constants' Laplace covariance in θ (an array, not written to ``fit.json``). ``r`` and ``J``
+    at θ over the whole window are computed if not given."""
     theta = jnp.asarray(theta)
     if r is None or J is None:
         r, J = residuals_and_jacobian(problem, theta, jnp.asarray(problem.frame_index.shape[0]))
@@ -82,25 +84,19 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
         corr = cov_c / np.outer(se, se)
     info = pinv_or_nan(cov_c / s2) if nc else np.zeros((0, 0))
     lam, vec = np.linalg.eigh(info) if nc and np.all(np.isfinite(info)) else (np.full(nc, np.nan), np.full((nc, nc), np.nan))
-    values = free.values(np.asarray(theta))
     th, (b_lo, b_hi) = np.asarray(theta), free.theta_bounds()
+    values, se_nat, rel = free.values(th), free.natural_se(th, se), free.relative_se(th, se)
+    lo, hi = free.interval(th, se)
     constants = {}
     for i, name in enumerate(free.names):
-        if free.log[i]:
-            rel = float(se[i])
-            lo, hi = values[i] * np.exp(-1.96 * se[i]), values[i] * np.exp(1.96 * se[i])
-            se_nat = float(values[i] * se[i])
-        else:
-            se_nat = float(se[i])
-            rel = se_nat / abs(values[i]) if values[i] != 0 else math.inf
-            lo, hi = values[i] - 1.96 * se_nat, values[i] + 1.96 * se_nat
-        constants[name] = {"value": float(values[i]), "se": se_nat, "se_log": float(se[i]) if free.log[i] else None,
-                           "relative_se": rel, "interval_95": [float(lo), float(hi)], "verdict": verdict(rel),
-                           "at_bound": _at_bound(th[i], b_lo[i], b_hi[i])}
+        constants[name] = {"value": float(values[i]), "se": float(se_nat[i]),
+                           "se_log": float(se[i]) if free.log[i] else None,
+                           "relative_se": float(rel[i]), "interval_95": [float(lo[i]), float(hi[i])],
+                           "verdict": verdict(float(rel[i])), "at_bound": _at_bound(th[i], b_lo[i], b_hi[i])}
     eig = [{"eigenvalue": float(lam[k]), "vector": vec[:, k].tolist(),
             "combination": describe_combination(free.names, vec[:, k], free.log)} for k in range(nc)]
     return {"constants": constants, "names": list(free.names),
             "correlation": np.nan_to_num(corr).tolist(), "information_eigen": eig,
             "weakest_combination": eig[0]["combination"] if eig else None,
-            "n_residuals": N, "n_parameters": p, "noise_scale_squared": s2,
+            "n_residuals": N, "n_parameters": p, "noise_scale_squared": s2, "cov_theta": cov_c,
             "condition_number": float(lam[-1] / lam[0]) if nc and lam[0] > 0 else math.inf}

@@ -8,7 +8,7 @@ Coordinates z (D,): per free constant c, ``log c`` (``parameterisation="log"``) 
 * prior: log-uniform (p(c) ∝ 1/c) or uniform on each constant's bounds [lo, hi], times the
   Jacobian |dc/dz| of the coordinates; −inf outside the box (such proposals are rejected);
   s log-uniform on ``noise_bounds``;
-* likelihood: with the whitened residuals r(θ) of :class:`~fitting.problem.Problem` (whose
+* likelihood: with the whitened residuals r(θ) of :class:`~fitting.model.problem.Problem` (whose
   ½‖r‖² is the fit's loss, Gaussian or robust), log L = −½‖r‖²/s² − Σ_obs log Z(s), where each
   observation is a 3-vector with density ∝ exp(−ρ(|e|/σ)) in its error e. Gaussian:
   Z ∝ s³. Huber with threshold c (σ units): ρ is homogeneous, ρ_{c/s}(x/s) = ρ_c(x)/s², so
@@ -37,8 +37,9 @@ from jaxtyping import Array, Float
 
 import clothjax as cj
 
-from .config import ConfigError, PosteriorConfig
-from .problem import FreeParameters, Problem
+from fitting.config import ConfigError, PosteriorConfig
+from fitting.model.parameters import FreeParameters
+from fitting.model.problem import Problem
 
 
 def log_z3_huber(c):
@@ -229,7 +230,7 @@ def _ensemble(density: LogDensity, problem: Problem, z, mode: str, devices: int)
 def ensemble_log_prob(density: LogDensity, problem: Problem, z, mode: str = "auto") -> np.ndarray:
     """log p at each row of z (B, D), in one compiled call: ``vmap`` or ``map`` over the
     walkers, each of :func:`ensemble_devices` local devices taking an equal slice (on a CPU,
-    one device per core with :func:`fitting.devices.configure_cpu`)."""
+    one device per core with :func:`clothjax.runtime.configure_cpu`)."""
     z = jnp.asarray(z)
     devices = ensemble_devices(z.shape[0])
     mode = ensemble_mode(mode, problem.x0.shape[0])

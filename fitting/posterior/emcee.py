@@ -23,13 +23,15 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import emcee
 import numpy as np
 from tqdm.auto import tqdm
+
+from clothjax.errors import CheckpointMismatch
 
 MOVES = ("stretch", "de")
 """emcee's proposals: ``stretch`` (Goodman & Weare's stretch move, emcee's default) or ``de``
@@ -82,7 +84,6 @@ class EmceeResult:
     burn: int
     thin: int
     seconds: float
-    extra: dict = field(default_factory=dict)
 
     @property
     def iterations(self) -> int:
@@ -149,7 +150,7 @@ def run_emcee(log_prob: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, path
     if resume and path.is_file() and backend.initialized:
         attrs = _read_attrs(backend)
         if attrs.get("fingerprint", "") != fingerprint:
-            raise ValueError(f"{path} [{group}]: the saved chain belongs to a different configuration; "
+            raise CheckpointMismatch(f"{path} [{group}]: the saved chain belongs to a different configuration; "
                              "remove it or run without --resume")
         fresh = backend.iteration == 0
     if fresh:

@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import NutsConfig
-from .posterior_density import LogDensity
-from .problem import Problem
+from fitting.config import NutsConfig
+from fitting.posterior.density import LogDensity
+from fitting.model.problem import Problem
 
 
 @dataclass
@@ -69,7 +69,7 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
              seed: int = 0, path: Path | None = None, progress: bool = True) -> NutsResult:
     """``cfg.chains`` chains started at draws from N(z_mean, z_cov) inside the support.
     ``density`` is any equinox Module called as ``density(problem, z)`` with an
-    ``in_support(z)`` method (:class:`~fitting.posterior_density.LogDensity`)."""
+    ``in_support(z)`` method (:class:`~fitting.posterior.density.LogDensity`)."""
     rng = np.random.default_rng(seed)
     D = len(z_mean)
     L = np.linalg.cholesky(z_cov + 1e-12 * np.eye(D) * np.trace(z_cov) / D)

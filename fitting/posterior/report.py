@@ -6,7 +6,6 @@ estimates at every check against N/``tau_factor``). Files are written atomically
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -15,16 +14,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from clothjax.atomic import write_text  # noqa: E402
+from clothjax.atomic import write_figure, write_json, write_text  # noqa: E402
 
-FIGURES = ("corner.png", "marginals.png", "trace.png", "tau.png")
+RESULT_FILES = ("posterior.h5", "posterior.json", "posterior.md")
 
 
 def _save(fig, path: Path) -> None:
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    write_figure(path, fig, dpi=90)
 
 
 def _log10_constants(z: np.ndarray, density) -> np.ndarray:
@@ -184,22 +180,20 @@ def markdown(doc: dict, written: list[str]) -> str:
 def write_outputs(out: Path, doc: dict, results: dict, density, free) -> None:
     written = figures(out, doc, results, density)
     doc["figures"] = written
-    write_text(out / "posterior.json", json.dumps(jsonable(doc), indent=2, allow_nan=False))
+    write_json(out / "posterior.json", doc, indent=2)
     write_text(out / "posterior.md", markdown(doc, written))
 
 
-def jsonable(o):
-    """``o`` with numpy values as Python ones and non-finite floats as None (JSON has no NaN)."""
-    if isinstance(o, dict):
-        return {str(k): jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return jsonable(o.tolist())
-    if isinstance(o, (bool, np.bool_)):
-        return bool(o)
-    if isinstance(o, (int, np.integer)):
-        return int(o)
-    if isinstance(o, (float, np.floating)):
-        return float(o) if np.isfinite(o) else None
-    return o
+def print_summary(doc: dict, out: Path) -> None:
+    """Print each sampler's stopping-rule outcome, ESS per second and 90 % intervals."""
+    for sampler in ("emcee", "nuts"):
+        if sampler not in doc:
+            continue
+        s = doc[sampler]
+        state = "" if sampler == "nuts" else (" (stopping rule met)" if s["converged"] else
+                                              " (WARNING: stopping rule NOT met in every run)")
+        print(f"{sampler}{state}: min bulk ESS {s['min_ess_bulk']:.0f} in {s['seconds']:.0f} s "
+              f"({s['ess_per_second']:.3g} /s)")
+        for name, q in s["summary"].items():
+            print(f"  {name:12s} {q['q50']:.5g}  (90 %: {q['q05']:.4g} .. {q['q95']:.4g})")
+    print(f"wrote {out}/" + ", ".join(RESULT_FILES) + ", figures")

@@ -1,40 +1,30 @@
-"""``python -m fitting.posterior fabric.yaml``: MCMC over a fit's constants.
+"""MCMC over a fit's constants: the walkers' start, the samplers, the analysis of the chains.
 
-Reads the configuration and its ``posterior:`` section (defaults without one,
-:class:`~fitting.config.PosteriorConfig`), reuses ``fit.json`` in the output folder when it
-was written for the same configuration (else fits first, :func:`fitting.run.fit`), and
-samples the posterior of the free constants (:mod:`fitting.posterior_density`):
+:func:`sample_posterior` samples the posterior of the free constants
+(:mod:`fitting.posterior.density`) around a fit's θ̂ and Laplace covariance:
 
-* emcee (:mod:`fitting.posterior_emcee`): ``runs`` independent ensembles of ``walkers``,
+* emcee (:mod:`fitting.posterior.emcee`): ``runs`` independent ensembles of ``walkers``,
   started in a small ball (``init_scale`` × the Laplace covariance) around the fit, each
   run to the τ stopping rule in its own group of ``posterior.h5`` (``--resume`` continues
   a killed run);
-* NUTS (:mod:`fitting.posterior_nuts`) on the same density, with gradients through the
+* NUTS (:mod:`fitting.posterior.nuts`) on the same density, with gradients through the
   simulator;
 
-then writes ``posterior.json``, ``posterior.md`` and figures (:mod:`fitting.posterior_report`)
-beside the fit's files: per constant mean, sd, 5/50/95 %, τ, ESS (arviz), R̂ over the
-independent runs, effective samples per second of each sampler, and the Laplace
-approximation against the MCMC marginals.
-
-Exit codes: 0 done (the report says whether each run met its stopping rule), 2 bad input.
+and :func:`analyse` gives the ``posterior.json`` numbers: per constant mean, sd, 5/50/95 %, τ,
+ESS (arviz), R̂ over the independent runs, effective samples per second of each sampler, and
+the Laplace approximation against the MCMC marginals. The whole job is
+:func:`fitting.pipeline.posterior`.
 """
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import json
 import math
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, PosteriorConfig
-
-RESULT_FILES = ("posterior.h5", "posterior.json", "posterior.md")
+from fitting.config import ConfigError, PosteriorConfig
 
 
 def check_config(cfg) -> None:
@@ -62,22 +52,25 @@ def check_config(cfg) -> None:
                           f"got {post.walkers}")
 
 
+def laplace_start(se_theta: np.ndarray, corr: np.ndarray) -> np.ndarray:
+    """The Laplace covariance (p, p) of the constants in θ from their SEs in θ and their
+    correlation matrix; a constant without a finite positive SE gets a wide one (1 in θ), and
+    undefined correlations are 0, so that the starting ball is still defined."""
+    se = np.array([v if v is not None and math.isfinite(v) and v > 0 else 1.0 for v in se_theta], float)
+    corr = np.nan_to_num(np.asarray(corr, float))
+    np.fill_diagonal(corr, 1.0)
+    return corr * np.outer(se, se)
+
+
 def laplace_from_fit(doc: dict, free) -> tuple[np.ndarray, np.ndarray, float]:
     """θ̂ (the best start's final θ), the Laplace covariance s²(JᵀJ)⁻¹ of the constants in
-    θ, and s², from a ``fit.json`` document. A constant without a finite standard error gets
-    a wide one (1 in θ) so that the starting ball is still defined."""
+    θ (:func:`laplace_start`), and s², from a ``fit.json`` document."""
     best = doc["optimiser"]["best_start"]
     start = next(s for s in doc["optimiser"]["starts"] if s["start"] == best)
     theta = np.asarray(start["stages"][-1]["theta"], float)[:len(free.names)]
-    se = []
-    for name, lg in zip(free.names, free.log):
-        c = doc["constants"][name]
-        v = c["se_log"] if lg else c["se"]
-        se.append(v if v is not None and math.isfinite(v) and v > 0 else 1.0)
-    se = np.asarray(se)
-    corr = np.nan_to_num(np.asarray(doc["correlation"]["matrix"], float))
-    np.fill_diagonal(corr, 1.0)
-    return theta, corr * np.outer(se, se), float(doc["noise_scale_squared"])
+    se = [doc["constants"][name]["se_log" if lg else "se"] for name, lg in zip(free.names, free.log)]
+    s2 = doc["noise_scale_squared"]
+    return theta, laplace_start(se, doc["correlation"]["matrix"]), math.nan if s2 is None else float(s2)
 
 
 def _inside(density, z_mean, z_cov):
@@ -101,7 +94,7 @@ def _inside(density, z_mean, z_cov):
 def _start_ball(density, problem, z_mean, z_cov, walkers: int, scale: float, rng, mode: str):
     """``walkers`` points z_mean + scale·L·ξ inside the support with finite log p; the log p
     of the first batch (the call that compiles) and its seconds."""
-    from .posterior_density import ensemble_log_prob
+    from fitting.posterior.density import ensemble_log_prob
 
     D = len(z_mean)
     L = np.linalg.cholesky(z_cov + 1e-12 * np.eye(D) * max(np.trace(z_cov) / D, 1e-300))
@@ -123,12 +116,12 @@ def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConf
                      fingerprint: str = "", resume: bool = False, progress: bool = True, s2: float = 1.0,
                      n_residuals: int | None = None, on_step=None) -> dict:
     """Run the samplers of ``post`` on ``density``; returns ``emcee`` (a list of
-    :class:`~fitting.posterior_emcee.EmceeResult`, one per run), ``nuts`` (or None), the
+    :class:`~fitting.posterior.emcee.EmceeResult`, one per run), ``nuts`` (or None), the
     Laplace mean and covariance in the density's coordinates (``z_mean``, ``z_cov``) and the
     ensemble call's ``compile_seconds``. ``cov_theta`` is the Laplace covariance of the
     constants in the fit's θ for noise scale s² = ``s2``."""
-    from .posterior_density import ensemble_log_prob, laplace_in_coordinates
-    from .posterior_emcee import run_emcee
+    from fitting.posterior.density import ensemble_log_prob, laplace_in_coordinates
+    from fitting.posterior.emcee import run_emcee
 
     z_mean, z_cov = laplace_in_coordinates(density, theta_hat, cov_theta)
     if density.sample_noise:
@@ -154,7 +147,7 @@ def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConf
                             label=f"emcee run {k + 1}/{post.runs}")
             out["emcee"].append(res)
     if post.sampler in ("nuts", "both"):
-        from .posterior_nuts import run_nuts
+        from fitting.posterior.nuts import run_nuts
 
         out["nuts"] = run_nuts(density, problem, z_mean, z_cov, post.nuts, seed=post.seed, path=path,
                                progress=progress)
@@ -163,7 +156,7 @@ def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConf
 
 def analyse(results: dict, density, free, theta_hat, cov_theta) -> dict:
     """The ``posterior.json`` numbers of :func:`sample_posterior`'s results."""
-    from .posterior_diagnostics import arviz_diagnostics, laplace_comparison, summary
+    from fitting.posterior.diagnostics import arviz_diagnostics, laplace_comparison, summary
 
     names = list(density.coordinate_names)
     p = len(free.names)
@@ -222,98 +215,3 @@ def analyse(results: dict, density, free, theta_hat, cov_theta) -> dict:
     doc["laplace"] = {"theta_hat": list(map(float, theta_hat)), "sd_theta": sd_theta.tolist(),
                       "covariance_theta": np.asarray(cov_theta).tolist()}
     return doc
-
-
-def _fit_document(cfg, *, progress: bool) -> dict:
-    """The fit's ``fit.json`` for this configuration: read back when it matches, else fitted."""
-    from .config import dump_config
-    from .run import fit
-
-    path = cfg.output_dir / "fit.json"
-    if path.is_file():
-        doc = json.loads(path.read_text())
-        mine = {k: v for k, v in dump_config(cfg).items() if k != "posterior"}
-        theirs = {k: v for k, v in doc.get("configuration", {}).items() if k != "posterior"}
-        if mine == theirs:
-            return doc
-        if progress:
-            print(f"{path} was written for another configuration: fitting again", flush=True)
-    return fit(cfg, progress=progress)
-
-
-def posterior(cfg, *, resume: bool = False, progress: bool = True, fit_doc: dict | None = None) -> dict:
-    """The whole job: fit (or reuse it), sample, analyse, write; returns ``posterior.json``."""
-    from .config import dump_config
-    from .posterior_density import build_density
-    from .posterior_report import write_outputs
-    from .run import _fingerprint, prepare
-
-    post = cfg.posterior or PosteriorConfig()
-    check_config(cfg)
-    capture, scene, free, problem, windows = prepare(cfg)
-    doc_fit = fit_doc or _fit_document(cfg, progress=progress)
-    theta_hat, cov_fit, s2_fit = laplace_from_fit(doc_fit, free)
-    density = build_density(post, free, problem, fit_s2=s2_fit)
-    s2 = {"fixed": 1.0, "estimated": s2_fit, "sampled": s2_fit}[post.noise]
-    cov_theta = cov_fit * (s2 / s2_fit)
-    out = cfg.output_dir
-    out.mkdir(parents=True, exist_ok=True)
-    fp = hashlib.sha1((_fingerprint(cfg, capture.path) + json.dumps(list(map(float, theta_hat)))).encode()).hexdigest()
-    t0 = time.time()
-    results = sample_posterior(density, problem, theta_hat, cov_theta, post, path=out / "posterior.h5",
-                               fingerprint=fp, resume=resume, progress=progress, s2=s2)
-    doc = {"name": cfg.name, "posterior": dump_config(cfg)["posterior"] or post.model_dump(mode="json"),
-           **analyse(results, density, free, theta_hat, cov_theta),
-           "fit": {"converged": doc_fit["converged"], "noise_scale_squared": s2_fit,
-                   "values": {n: doc_fit["constants"][n]["value"] for n in free.names}},
-           "n_residuals": int(problem.n_residuals), "seconds": time.time() - t0}
-    write_outputs(out, doc, results, density, free)
-    return doc
-
-
-def print_summary(doc: dict, out: Path) -> None:
-    for sampler in ("emcee", "nuts"):
-        if sampler not in doc:
-            continue
-        s = doc[sampler]
-        state = "" if sampler == "nuts" else (" (stopping rule met)" if s["converged"] else
-                                              " (WARNING: stopping rule NOT met in every run)")
-        print(f"{sampler}{state}: min bulk ESS {s['min_ess_bulk']:.0f} in {s['seconds']:.0f} s "
-              f"({s['ess_per_second']:.3g} /s)")
-        for name, q in s["summary"].items():
-            print(f"  {name:12s} {q['q50']:.5g}  (90 %: {q['q05']:.4g} .. {q['q95']:.4g})")
-    print(f"wrote {out}/" + ", ".join(RESULT_FILES) + ", figures")
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m fitting.posterior", description=__doc__.split("\n\n")[0])
-    ap.add_argument("config", help="fabric.yaml")
-    ap.add_argument("--resume", action="store_true", help="continue interrupted emcee runs from posterior.h5")
-    ap.add_argument("--quiet", action="store_true", help="no progress bars")
-    a = ap.parse_args(argv)
-
-    import jax
-
-    from .devices import configure_cpu
-
-    configure_cpu()                         # the walkers on every core (before JAX's backend starts)
-    jax.config.update("jax_enable_x64", True)
-    from .config import load_config
-
-    try:
-        cfg = load_config(a.config)
-        doc = posterior(cfg, resume=a.resume, progress=not a.quiet)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
-        if "different configuration" in str(exc):
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        raise
-    print_summary(doc, cfg.output_dir)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -39,7 +39,7 @@ DEFAULT = {
 """The tiny problem: a 6 × 6 cloth swinging from two pinned corners, 20 fitted frames.
 ``optimiser``: :class:`~fitting.config.OptimiserConfig` keys of the fits; ``one_step_frames``:
 if given, the problem is rewritten with one step per frame and that many frames
-(:func:`~fitting.posterior_steps.one_step_per_frame`), to share a compilation with a sweep's.
+(:func:`~fitting.posterior.steps.one_step_per_frame`), to share a compilation with a sweep's.
 ``start``: ``placed`` (the fitter places the initial state from frame 0's noise-free dense
 map and its noisy features, as on a real capture: the intervals then leave out the initial
 state's error) or ``exact`` (frame 0's features are dropped, so the placement from the
@@ -103,22 +103,22 @@ def _drop_first_frame_features(path: Path) -> None:
 
 def replicate(index: int, s: dict) -> dict:
     """One calibration replicate (see the module docstring); a JSON-able dict."""
-    import jax
+    from clothjax.runtime import setup_jax
 
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(cache=False)                  # a worker process's JAX
     import jax.numpy as jnp
 
     from clothjax.params import TABLE_3_1
 
-    from .config import OptimiserConfig, PosteriorConfig, parse_config
-    from .optimise import best_run, run_fit
-    from .posterior import sample_posterior
-    from .posterior_density import build_density
-    from .posterior_diagnostics import interval_hits, normal_interval_hits
-    from .posterior_steps import one_step_per_frame
-    from .run import prepare
-    from .synthetic import TruthConfig, write_synthetic
-    from .uncertainty import pinv_or_nan
+    from fitting.config import OptimiserConfig, PosteriorConfig, parse_config
+    from fitting.optimise import best_run, run_fit
+    from fitting.posterior.sampling import sample_posterior
+    from fitting.posterior.density import build_density
+    from fitting.posterior.diagnostics import interval_hits, normal_interval_hits
+    from fitting.posterior.steps import one_step_per_frame
+    from fitting.model.prepared import prepare
+    from fitting.synthetic.truth import TruthConfig, write_synthetic
+    from fitting.optimise import pinv_or_nan
 
     start = s.get("start", "placed")
     if start not in ("placed", "exact"):
@@ -145,7 +145,7 @@ def replicate(index: int, s: dict) -> dict:
     if best.final_eval is not None:
         r, J, _ = best.final_eval
     else:
-        from .optimise import residuals_and_jacobian
+        from fitting.optimise import residuals_and_jacobian
 
         r, J = residuals_and_jacobian(problem, jnp.asarray(theta), jnp.asarray(windows[-1]))
     J = np.asarray(J)

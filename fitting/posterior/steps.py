@@ -15,7 +15,7 @@ import dataclasses
 
 import equinox as eqx
 
-from .problem import Problem
+from fitting.model.problem import Problem
 
 
 def one_step_per_frame(problem: Problem, n_steps: int) -> Problem:

@@ -1,4 +1,4 @@
-"""A synthetic capture with known constants: ``python -m fitting.synthetic truth.yaml OUT/``.
+"""A synthetic capture with known constants (the command line: ``python -m fitting.synthetic truth.yaml OUT/``).
 
 Simulates a scene with chosen constants (usually at a finer ``dt`` than a fit uses) and
 writes what a capture of it would give, plus ``OUT/truth.json`` (the constants, the scene and
@@ -23,16 +23,14 @@ the rest Table 3.1), ``simulation`` (``dt``, solver), ``frames`` (``count``, ``f
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import Field, PositiveFloat, PositiveInt
 
-from .config import ClothConfig, ConfigError, SceneConfig, SolverKeys, Vec3, _Frozen, parse_config, read_yaml
+from fitting.config import ClothConfig, ConfigError, SceneConfig, SolverKeys, Vec3, _Frozen, parse_config, read_yaml
 
 
 class PlacementConfig(_Frozen):
@@ -107,12 +105,9 @@ def truth_params(cfg: TruthConfig):
 def simulate_truth(cfg: TruthConfig) -> dict:
     """The true motion: ``mesh``, frame ``times`` (F,) s, positions ``x`` (F, n, 3) m (frame 0
     is the state after ``settle``), and the ``params``."""
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import clothjax as cj
 
-    from .scene import cloth_mesh, handle_vertices, make_colliders, merge_controls
+    from fitting.model.scene import cloth_mesh, handle_vertices, make_colliders, merge_controls
 
     mesh = cloth_mesh(cfg.cloth)
     uv = np.asarray(mesh.uv)
@@ -153,7 +148,7 @@ def simulate_truth(cfg: TruthConfig) -> dict:
 
 
 def _interp(mesh, x: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from .observe import barycentric
+    from fitting.model.observe import barycentric
 
     b = barycentric(np.asarray(mesh.uv), np.asarray(mesh.faces), uv, tolerance=0.0)
     return np.einsum("ma,mak->mk", b.weights, x[b.vertices]), b.kept
@@ -228,24 +223,3 @@ def write_synthetic(cfg: TruthConfig, out: Path, *, progress: bool = True) -> Pa
         "frames": cfg.frames.count, "fps": cfg.frames.fps,
         "config": cfg.model_dump(mode="json")}, indent=2))
     return out
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m fitting.synthetic", description=__doc__.split("\n\n")[0])
-    ap.add_argument("truth", help="truth.yaml")
-    ap.add_argument("out", help="output folder")
-    ap.add_argument("--quiet", action="store_true")
-    a = ap.parse_args(argv)
-    try:
-        cfg = load_truth(a.truth)
-        write_synthetic(cfg, Path(a.out), progress=not a.quiet)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {a.out} (truth.json, truth_rollout.npz, "
-          + ("capture folder for capture.run)" if cfg.render else "capture_out/capture.npz)"))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from fitting.synthetic import TruthConfig, write_synthetic
+from fitting.synthetic.truth import TruthConfig, write_synthetic
 
 SIZE = 0.4
 SEVEN = ("k_stretch", "k_shear", "k_bend", "d_stretch", "d_shear", "d_bend", "k_drag")

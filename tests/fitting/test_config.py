@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitting.capture_data import load_capture_data
+from fitting.model.capture_data import load_capture_data
 from fitting.config import ConfigError, load_config
-from fitting.run import main, prepare
+from fitting.pipeline import prepare
+from fitting.run import main
 
 from .synthetic_scenes import fabric, write_fabric
 

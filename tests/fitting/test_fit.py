@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from fitting.config import load_config
-from fitting.optimise import Checkpoint, FitRun, StageResult, _run_stage, best_run, residuals_and_jacobian, run_fit
-from fitting.problem import FAILED_RESIDUAL, _robust
-from fitting.run import fit, main, prepare
-from fitting.uncertainty import gauss_newton
+from fitting.optimise import Checkpoint, FitRun, StageResult, best_run, residuals_and_jacobian, run_fit
+from fitting.optimise.stages import _run_stage
+from fitting.model.problem import FAILED_RESIDUAL, _robust
+from fitting.pipeline import fit, prepare
+from fitting.run import main
+from fitting.optimise import gauss_newton
 
 from .synthetic_scenes import SEVEN, fabric, make_capture, off_by_three, truth_values, write_fabric
 
@@ -60,7 +62,7 @@ def test_robust_rescaling_gives_rho():
 def test_all_constants_fixed_is_a_no_op(tmp_path, swing_capture):
     params = {k: {"fixed": float(v)} for k, v in zip(SEVEN, truth_values())}
     cfg = load_config(write_fabric(tmp_path / "fixed.yaml", fabric(swing_capture, parameters=params)))
-    doc = fit(cfg, progress=False, write=False)
+    doc = fit(cfg, progress=False, write=False).doc
     assert doc["constants"] == {} and doc["converged"]
     stages = doc["optimiser"]["starts"][0]["stages"]
     assert stages[0]["steps"] == 0 and doc["optimiser"]["history"] == []
@@ -74,7 +76,7 @@ def _stage_of_one_step(method, loss, ok, state, n=12):
 
     class Stepper:
         def step(self, y, state_, problem, w):
-            return y, state, loss, ok, True, y, 0
+            return y, state, loss, ok, True, y, loss, 0
 
     Stepper.method = method
     free = SimpleNamespace(names=["k_stretch"], values=lambda th: np.exp(th))
@@ -203,7 +205,7 @@ def test_the_gauss_newton_decrement_ignores_constants_held_at_a_bound():
 
 
 def test_a_constant_on_a_bound_is_marked():
-    from fitting.uncertainty import _at_bound
+    from fitting.optimise.covariance import _at_bound
     assert _at_bound(np.log(1e-8), np.log(1e-8), np.log(1e-2)) == "lower"
     assert _at_bound(np.log(1e-2), np.log(1e-8), np.log(1e-2)) == "upper"
     assert _at_bound(np.log(1e-5), np.log(1e-8), np.log(1e-2)) is None

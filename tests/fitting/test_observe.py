@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import clothjax as cj
-from fitting.geometry import surface_offsets
-from fitting.observe import barycentric, observe
-from fitting.placement import place_frame
+from fitting.model.geometry import surface_offsets
+from fitting.model.observe import barycentric, observe
+from fitting.model.placement import place_frame
 
 
 def _affine(uv, seed=0):

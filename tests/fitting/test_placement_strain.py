@@ -9,7 +9,7 @@ import pytest
 
 import clothjax as cj
 from fitting.config import ConfigError, load_config
-from fitting.placement import place_frame
+from fitting.model.placement import place_frame
 
 from .synthetic_scenes import fabric, write_fabric
 

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from fitting.config import ConfigError, dump_config, load_config
-from fitting.posterior_density import (VMAP_MAX_VERTICES, LogDensity, _ensemble, build_density, ensemble_devices,
+from fitting.posterior.density import (VMAP_MAX_VERTICES, LogDensity, _ensemble, build_density, ensemble_devices,
                                        ensemble_log_prob, ensemble_mode, log_z3_huber, with_coordinates)
-from fitting.posterior_emcee import burn_thin, run_emcee, stop_rule
+from fitting.posterior.emcee import burn_thin, run_emcee, stop_rule
 
 from .synthetic_scenes import SEVEN, fabric, make_capture, truth_values, write_fabric
 
@@ -144,7 +144,7 @@ def test_posterior_section_errors(tmp_path, swing_capture):
     d["posterior"] = {"noise_bounds": [2, 3]}
     with pytest.raises(ConfigError, match="noise_bounds"):
         load_config(write_fabric(tmp_path / "c.yaml", d))
-    from fitting.run import prepare
+    from fitting.pipeline import prepare
 
     d["posterior"] = {}
     cfg = load_config(write_fabric(tmp_path / "d.yaml", d))            # the default constants have no bounds
@@ -161,8 +161,8 @@ def _bounded(capture, **post):
 
 
 def test_cli_samples_the_tiny_swing_and_writes_every_output(tmp_path):
-    from fitting.posterior import main
-    from fitting.run import prepare
+    from fitting.posterior.__main__ import main
+    from fitting.pipeline import prepare
 
     cap = make_capture(tmp_path / "cap", features={"per_frame": 60, "noise_mm": 1.0, "seed": 3})
     d = _bounded(cap, walkers=16, max_steps=40, check_every=20, runs=2)
@@ -233,14 +233,14 @@ class _Gaussian(eqx.Module):
 
 def test_nuts_samples_a_gaussian(tmp_path):
     from fitting.config import NutsConfig
-    from fitting.posterior_nuts import run_nuts
+    from fitting.posterior.nuts import run_nuts
 
     res = run_nuts(_Gaussian(jnp.asarray(PREC)), None, np.zeros(2), 0.5 * np.eye(2),
                    NutsConfig(chains=2, warmup=150, samples=400, max_depth=5), path=tmp_path / "p.h5", progress=False)
     assert res.draws.shape == (2, 400, 2) and res.divergent.sum() == 0
     assert np.allclose(np.cov(res.samples().T), COV, atol=0.15)
     assert 0.6 < res.acceptance.mean() < 0.98 and res.compile_seconds > 0
-    from fitting.posterior_diagnostics import arviz_diagnostics
+    from fitting.posterior.diagnostics import arviz_diagnostics
 
     d = arviz_diagnostics(res.draws, ["a", "b"])
     assert min(v["ess_bulk"] for v in d.values()) > 200 and max(v["rhat"] for v in d.values()) < 1.02
@@ -249,7 +249,7 @@ def test_nuts_samples_a_gaussian(tmp_path):
 
 
 def test_a_chain_that_never_moved_has_no_effective_samples():
-    from fitting.posterior_diagnostics import arviz_diagnostics
+    from fitting.posterior.diagnostics import arviz_diagnostics
     rng = np.random.default_rng(0)
     draws = np.stack([np.full((2, 40), 1.5), rng.standard_normal((2, 40))], axis=-1)  # (chains, draws, 2)
     d = arviz_diagnostics(draws, ["stuck", "moving"])
@@ -267,7 +267,7 @@ def test_auto_ensemble_batches_small_cloths_and_loops_over_large_ones_on_a_cpu()
 def test_cpu_configuration_changes_nothing_once_the_backend_started(monkeypatch):
     import os
 
-    from fitting.devices import configure_cpu
+    from clothjax.runtime import configure_cpu
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
     jax.devices()                                            # the backend has started
@@ -278,7 +278,7 @@ def test_cpu_configuration_adds_only_the_flags_not_named(monkeypatch):
     import os
 
     from clothjax.jax_private import PRIVATE
-    from fitting import devices
+    from clothjax import runtime as devices
 
     if PRIVATE is not None:                                  # as before JAX's backend starts
         monkeypatch.setattr(PRIVATE, "backends_are_initialized", lambda: False)

@@ -7,7 +7,7 @@ import numpy as np
 
 from fitting.config import load_config
 from fitting.optimise import rollout_at
-from fitting.run import prepare
+from fitting.pipeline import prepare
 
 from .synthetic_scenes import SIZE, fabric, make_capture, write_fabric
 

@@ -1,0 +1,146 @@
+"""The main job as functions on typed values: prepare → fit → posterior.
+
+:func:`prepare` (:mod:`fitting.model.prepared`) turns a configuration and its capture into a
+:class:`~fitting.model.prepared.Prepared`; :func:`fit` fits it and returns a :class:`FitResult`
+(the ``fit.json`` document, θ̂ and its Laplace covariance); :func:`posterior` samples from a
+fit and returns a :class:`PosteriorResult`. Each takes the values the step before it made, so
+nothing is built twice; the command lines (:mod:`fitting.run`, :mod:`fitting.posterior`) only
+parse, call these and print.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from fitting.config import FitConfig, PosteriorConfig, dump_config
+from fitting.model.prepared import Prepared, fingerprint, prepare
+from fitting.optimise.results import FitRun
+
+__all__ = ["prepare", "Prepared", "fit", "FitResult", "posterior", "PosteriorResult"]
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """A finished fit: ``doc`` (the ``fit.json`` document), ``theta`` (n_theta,) θ̂ of the best
+    start, ``cov_theta`` (p, p) the constants' Laplace covariance s²(JᵀJ)⁺ in θ, ``s2`` the
+    noise scale s², the ``runs`` of every start, and the fitted ``rollout``."""
+
+    doc: dict
+    theta: np.ndarray
+    cov_theta: np.ndarray
+    s2: float
+    runs: tuple[FitRun, ...]
+    rollout: object
+
+
+@dataclass(frozen=True)
+class PosteriorResult:
+    """A finished posterior: ``doc`` (the ``posterior.json`` document) and the samplers' raw
+    ``results`` (:func:`fitting.posterior.sampling.sample_posterior`)."""
+
+    doc: dict
+    results: dict
+
+
+def fit(cfg: FitConfig, *, prepared: Prepared | None = None, resume: bool = False, progress: bool = True,
+        write: bool = True) -> FitResult:
+    """Fit ``cfg`` (prepared here unless ``prepared`` is given); with ``write``, checkpoint under
+    ``<output>/checkpoint`` and write ``fit.json``, ``report.md``, figures and the rollout."""
+    import jax.numpy as jnp
+
+    from fitting.optimise import Checkpoint, best_run, gauss_newton, rollout_at, run_fit
+    from fitting.report import fit_json, markdown, rollout as rollout_files
+
+    t_start = time.time()
+    capture, scene, free, problem, windows = prepared if prepared is not None else prepare(cfg)
+    out = cfg.output_dir
+    inputs = {"configuration": dump_config(cfg), "capture": str(capture.path)}
+    ck = Checkpoint(out / "checkpoint" if write else None, fingerprint(cfg, capture.path), inputs)
+    runs = run_fit(problem, free, cfg.fit.optimiser, windows, checkpoint=ck, resume=resume, progress=progress)
+    best = best_run(runs)
+    theta = jnp.asarray(best.final.theta)
+    if best.final_eval is not None:
+        r, J, rollout = best.final_eval
+    else:
+        r = J = None
+        rollout = rollout_at(problem, theta, jnp.asarray(windows[-1]))
+    xs = np.asarray(rollout.x)
+    unc = gauss_newton(problem, free, theta, r=r, J=J)
+    residuals = fit_json.residual_table(problem, scene, xs)
+    doc = fit_json.fit_json(cfg, scene, free, runs, best, unc, residuals, bool(int(rollout.result) == 0))
+    doc["seconds"] = time.time() - t_start
+    if write:
+        out.mkdir(parents=True, exist_ok=True)
+        rollout_files.write_rollout(out, rollout, scene)
+        markdown.write_report(out, doc, scene, problem, free, best, xs)
+        fit_json.write_json(out / "fit.json", doc)
+    return FitResult(doc=doc, theta=np.asarray(theta), cov_theta=np.asarray(unc["cov_theta"]),
+                     s2=float(unc["noise_scale_squared"]), runs=tuple(runs), rollout=rollout)
+
+
+def _fit_for_posterior(cfg: FitConfig, prepared: Prepared, *, progress: bool):
+    """θ̂, the Laplace covariance and s² of this configuration's fit: from ``fit.json`` in the
+    output folder when it was written for the same configuration, else fitted now."""
+    from fitting.posterior.sampling import laplace_from_fit
+    from fitting.report.fit_json import read_fit_json
+
+    path = cfg.output_dir / "fit.json"
+    if path.is_file():
+        doc = read_fit_json(path)
+        mine = {k: v for k, v in dump_config(cfg).items() if k != "posterior"}
+        theirs = {k: v for k, v in doc.get("configuration", {}).items() if k != "posterior"}
+        if mine == theirs:
+            return doc, laplace_from_fit(doc, prepared.free)
+        if progress:
+            print(f"{path} was written for another configuration: fitting again", flush=True)
+    return _laplace_of(fit(cfg, prepared=prepared, progress=progress), prepared)
+
+
+def _laplace_of(result: FitResult, prepared: Prepared):
+    from fitting.posterior.sampling import laplace_start
+
+    p = len(prepared.free.names)
+    se = np.sqrt(np.clip(np.diag(result.cov_theta), 0, None))
+    corr = np.asarray(result.doc["correlation"]["matrix"], float)
+    theta_hat = np.asarray(result.theta, float)[:p]
+    return result.doc, (theta_hat, laplace_start(se, corr), result.s2)
+
+
+def posterior(cfg: FitConfig, *, prepared: Prepared | None = None, fit_result: FitResult | None = None,
+              resume: bool = False, progress: bool = True) -> PosteriorResult:
+    """Sample the posterior of ``cfg``'s free constants around its fit (``fit_result``, else
+    ``fit.json`` when it matches, else a fit now), analyse the chains, write ``posterior.h5``,
+    ``posterior.json``, ``posterior.md`` and figures beside the fit's files."""
+    from fitting.posterior.density import build_density
+    from fitting.posterior.report import write_outputs
+    from fitting.posterior.sampling import analyse, check_config, sample_posterior
+
+    post = cfg.posterior or PosteriorConfig()
+    check_config(cfg)
+    prepared = prepared if prepared is not None else prepare(cfg)
+    capture, scene, free, problem, windows = prepared
+    if fit_result is not None:
+        doc_fit, (theta_hat, cov_fit, s2_fit) = _laplace_of(fit_result, prepared)
+    else:
+        doc_fit, (theta_hat, cov_fit, s2_fit) = _fit_for_posterior(cfg, prepared, progress=progress)
+    density = build_density(post, free, problem, fit_s2=s2_fit)
+    s2 = {"fixed": 1.0, "estimated": s2_fit, "sampled": s2_fit}[post.noise]
+    cov_theta = cov_fit * (s2 / s2_fit)
+    out = cfg.output_dir
+    out.mkdir(parents=True, exist_ok=True)
+    fp = hashlib.sha1((fingerprint(cfg, capture.path) + json.dumps(list(map(float, theta_hat)))).encode()).hexdigest()
+    t0 = time.time()
+    results = sample_posterior(density, problem, theta_hat, cov_theta, post, path=out / "posterior.h5",
+                               fingerprint=fp, resume=resume, progress=progress, s2=s2)
+    doc = {"name": cfg.name, "posterior": dump_config(cfg)["posterior"] or post.model_dump(mode="json"),
+           **analyse(results, density, free, theta_hat, cov_theta),
+           "fit": {"converged": doc_fit["converged"], "noise_scale_squared": s2_fit,
+                   "values": {n: doc_fit["constants"][n]["value"] for n in free.names}},
+           "n_residuals": int(problem.n_residuals), "seconds": time.time() - t0}
+    write_outputs(out, doc, results, density, free)
+    return PosteriorResult(doc=doc, results=results)

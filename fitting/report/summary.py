@@ -1,0 +1,20 @@
+"""The fit's summary on the terminal: each constant with its SE, interval and verdict."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def print_summary(doc: dict, out: Path | None) -> None:
+    """Print a ``fit.json`` document's outcome, constants, residuals and weakest combination."""
+    print(("converged" if doc["converged"] else "WARNING: NOT CONVERGED") + f": {doc['stop_reason']}")
+    for name, c in doc["constants"].items():
+        lo, hi = c["interval_95"]
+        bound = f"; AT ITS {c['at_bound'].upper()} BOUND" if c.get("at_bound") else ""
+        print(f"  {name:10s} {c['value']:.5g} ± {c['se']:.3g}  (95 %: {lo:.4g} .. {hi:.4g}; {c['verdict']}{bound})")
+    for t, v in doc["residuals"].items():
+        print(f"  residual {t}: {v['rms_mm']:.3f} mm RMS over {v['count']} observations")
+    if doc["weakest_combination"]:
+        print(f"  weakest-determined combination: {doc['weakest_combination']}")
+    if out is not None:
+        print(f"wrote {out}/fit.json, report.md, rollout.npz, frames/")
