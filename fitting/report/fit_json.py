@@ -75,3 +75,24 @@ def fit_json(cfg: FitConfig, scene: Scene, free: FreeParameters, runs: list[FitR
 def write_json(path: Path, doc: dict) -> None:
     """``doc`` as strict JSON (non-finite numbers as null, with a ``<key>_reason``), atomically."""
     _write_json(path, doc)
+
+
+FIT_JSON_KEYS = ("configuration", "converged", "constants", "correlation", "noise_scale_squared", "optimiser")
+
+
+def read_fit_json(path: Path) -> dict:
+    """A ``fit.json`` document, checked for the keys a posterior reads; raises
+    :class:`~clothjax.errors.FileFormatError` naming the file and what is wrong."""
+    import json
+
+    from clothjax.errors import FileFormatError
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise FileFormatError(f"{path}: not a readable fit.json ({type(exc).__name__}: {exc}); remove it to fit "
+                              "again") from None
+    missing = [k for k in FIT_JSON_KEYS if not isinstance(doc, dict) or k not in doc]
+    if missing:
+        raise FileFormatError(f"{path}: a fit.json without the key(s) {missing}; remove it to fit again")
+    return doc
