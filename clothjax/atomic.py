@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from clothjax.errors import FileFormatError, MissingInput
+
 __all__ = ["atomic_output", "write_bytes", "write_text", "write_json", "strict_json", "savez", "write_png",
-           "write_figure"]
+           "write_figure", "read_json"]
 
 
 @contextlib.contextmanager
@@ -131,3 +133,31 @@ def write_figure(path, fig, *, dpi: int = 100) -> None:
     with atomic_output(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
     plt.close(fig)
+
+
+def read_json(path, *, what: str | None = None, required=()) -> dict:
+    """A JSON object from ``path``, parsed strictly (``NaN`` and ``Infinity`` refused, as RFC 8259
+    does), with ``required`` top-level keys. Raises ``MissingInput`` or ``FileFormatError``
+    (clothjax.errors) naming the file, and the line and column of a syntax error."""
+    path = Path(path)
+    what = what or path.name
+    if not path.is_file():
+        raise MissingInput(f"{path}: {what} not found" if not path.exists() else
+                           f"{path}: is a folder, expected the file {what}")
+
+    def refuse(name):
+        raise ValueError(f"{name} is not JSON (RFC 8259 has no non-finite numbers)")
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=refuse)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"{path}: not valid JSON at line {exc.lineno} column {exc.colno} ({exc.msg}); "
+                              f"truncated or not {what}?") from None
+    except (ValueError, UnicodeDecodeError, OSError) as exc:
+        raise FileFormatError(f"{path}: cannot read it as {what}: {exc}") from None
+    if not isinstance(doc, dict):
+        raise FileFormatError(f"{path}: holds a JSON {type(doc).__name__}, expected {what} (a JSON object)")
+    missing = [k for k in required if k not in doc]
+    if missing:
+        raise FileFormatError(f"{path}: not a {what}, lacks keys {missing}")
+    return doc

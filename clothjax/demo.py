@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -20,7 +21,10 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import clothjax as cj  # noqa: E402
-from clothjax import export, forces, viz  # noqa: E402
+from clothjax import atomic, export, forces, viz  # noqa: E402
+from clothjax.errors import cli_errors  # noqa: E402
+from clothjax.estimate import check_fits, rollout_cost  # noqa: E402
+from clothjax.output_folder import check_output_folder  # noqa: E402
 
 log = logging.getLogger("clothjax.demo")
 
@@ -34,20 +38,25 @@ def table_scene(patches: int, *, side=1.4, table_radius=0.45, table_height=0.75,
     return mesh, model, x0
 
 
-def main(argv=None):
+def _main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/demo"))
     ap.add_argument("--patches", type=int, default=40)
     ap.add_argument("--seconds", type=float, default=1.5)
     ap.add_argument("--dt", type=float, default=5e-3)
     ap.add_argument("--frames", type=int, default=15)
+    ap.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.patches < 2 or args.seconds <= 0 or args.dt <= 0 or args.frames < 1:
         ap.error("--patches must be >= 2 and --seconds, --dt, --frames positive")
+    check_output_folder(args.out)
+    substeps = max(1, int(round(args.seconds / args.dt / args.frames)))
+    cost = rollout_cost((args.patches + 1) ** 2, args.frames * substeps, args.frames)
+    check_fits(cost, where="--patches")
+    log.info("estimate: %s", cost.describe())
     mesh, model, x0 = table_scene(args.patches)
     params = cj.ClothParams()
-    substeps = max(1, int(round(args.seconds / args.dt / args.frames)))
     log.info("tablecloth: %dx%d patches, %d frames x %d steps of %g s (compiling first)...",
              args.patches, args.patches, args.frames, substeps, args.dt)
     t0 = time.perf_counter()
@@ -75,11 +84,16 @@ def main(argv=None):
                "mean_cg_iterations": float(np.mean(np.asarray(s.cg_iterations))),
                "all_cg_converged": bool(np.all(np.asarray(s.cg_converged))),
                "final_min_z": float(x_end[:, 2].min()), "frames": len(paths)}
-    with export.atomic_output(args.out / "summary.json") as tmp:
-        Path(tmp).write_text(json.dumps(summary, indent=2))
-    log.info(json.dumps(summary, indent=2))
+    atomic.write_json(args.out / "summary.json", summary, indent=2)
+    log.info(json.dumps(atomic.strict_json(summary), indent=2))
     log.info("wrote %s", args.out)
+    return 0
+
+
+def main(argv=None) -> int:
+    """The command line; an input error is ``error: …`` and exit 2 (``--debug``: its traceback)."""
+    return cli_errors(_main, argv)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
