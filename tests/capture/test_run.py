@@ -94,8 +94,10 @@ def test_interrupted_run_keeps_finished_frames(folder, tmp_path, monkeypatch):
     monkeypatch.setattr(run_mod, "subpixel_refine", interrupt_second)
     with pytest.raises(KeyboardInterrupt):
         run_capture(folder, tmp_path, progress=False, diagnostics=False)
-    done = tmp_path / "frames" / "000.npz"
-    assert done.is_file() and not (tmp_path / "frames" / "001.npz").exists()
+    staging = tmp_path.parent / f".{tmp_path.name}.staging"     # the unfinished set waits beside the folder
+    done = staging / "frames" / "000.npz"
+    assert done.is_file() and not (staging / "frames" / "001.npz").exists()
+    assert not (tmp_path / "capture.npz").exists()
     stamp = done.stat().st_mtime_ns
 
     calls.clear()
@@ -103,7 +105,7 @@ def test_interrupted_run_keeps_finished_frames(folder, tmp_path, monkeypatch):
     report = run_capture(folder, tmp_path, progress=False, diagnostics=False)
     assert len(calls) == 1                       # only frame 1 was processed again
     assert report["resumed_frames"] == [0] and report["frames"] == [0, 1]
-    assert done.stat().st_mtime_ns == stamp
+    assert (tmp_path / "frames" / "000.npz").stat().st_mtime_ns == stamp and not staging.exists()
     assert set(report["failed_frames"]) == {2, 3}
 
 
