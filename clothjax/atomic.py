@@ -14,6 +14,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,7 +24,7 @@ import numpy as np
 from clothjax.errors import FileFormatError, MissingInput
 
 __all__ = ["atomic_output", "write_bytes", "write_text", "write_json", "strict_json", "savez", "write_png",
-           "write_figure", "read_json"]
+           "write_figure", "read_json", "restore_nonfinite"]
 
 
 @contextlib.contextmanager
@@ -92,17 +93,61 @@ def strict_json(obj):
 
 
 def _nonfinite(v) -> str | None:
-    """What is not finite in a float or a flat list of floats, in words; None when all is finite."""
+    """What is not finite in a float or a (nested) list of floats, in words ("+infinity at [1]",
+    "NaN (not a number) at [0][2]"); None when all is finite or ``v`` holds other things."""
     if isinstance(v, (float, np.floating)) and not math.isfinite(float(v)):
         return _describe(float(v))
-    if isinstance(v, np.ndarray) and v.dtype.kind == "f" and v.ndim == 1:
+    if isinstance(v, np.ndarray) and v.dtype.kind == "f":
         v = v.tolist()
-    if isinstance(v, (list, tuple)) and v and all(isinstance(x, (float, int, np.floating, np.integer))
-                                                  or x is None for x in v):
-        bad = [f"{_describe(float(x))} at [{i}]" for i, x in enumerate(v)
-               if isinstance(x, (float, np.floating)) and not math.isfinite(float(x))]
-        return "; ".join(bad) or None
-    return None
+    if not isinstance(v, (list, tuple)) or not v:
+        return None
+    bad: list[str] = []
+
+    def walk(x, at: str) -> bool:
+        if isinstance(x, (list, tuple)):
+            return all(walk(y, f"{at}[{i}]") for i, y in enumerate(x))
+        if isinstance(x, (float, np.floating)):
+            if not math.isfinite(float(x)):
+                bad.append(f"{_describe(float(x))} at {at}")
+            return True
+        return x is None or isinstance(x, (int, np.integer))
+
+    return "; ".join(bad) or None if walk(v, "") else None
+
+
+_REASON = re.compile(r"(NaN \(not a number\)|\+infinity|-infinity)(?: at ((?:\[\d+\])+))?")
+_VALUES = {"NaN (not a number)": math.nan, "+infinity": math.inf, "-infinity": -math.inf}
+
+
+def restore_nonfinite(obj):
+    """The inverse of :func:`strict_json` for what it marked: in a dict, a ``<key>_reason``
+    written for a null (or nulls in a list) puts the NaN or infinity back and is removed.
+    Reasons that name no non-finite number (a caller's own) are kept."""
+    if isinstance(obj, list):
+        return [restore_nonfinite(v) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    out = {k: restore_nonfinite(v) for k, v in obj.items()}
+    for key in [k for k in obj if not k.endswith("_reason")]:
+        reason = obj.get(f"{key}_reason")
+        if not isinstance(reason, str):
+            continue
+        hits = [m for part in reason.split("; ") if (m := _REASON.fullmatch(part))]
+        if not hits or len(hits) != len(reason.split("; ")):
+            continue
+        value = out[key]
+        for m in hits:
+            idx = [int(i) for i in re.findall(r"\d+", m.group(2) or "")]
+            if not idx:
+                value = _VALUES[m.group(1)]
+                continue
+            node = value
+            for i in idx[:-1]:
+                node = node[i]
+            node[idx[-1]] = _VALUES[m.group(1)]
+        out[key] = value
+        del out[f"{key}_reason"]
+    return out
 
 
 def write_json(path, doc, *, indent: int | None = 1) -> None:
@@ -135,9 +180,10 @@ def write_figure(path, fig, *, dpi: int = 100) -> None:
     plt.close(fig)
 
 
-def read_json(path, *, what: str | None = None, required=()) -> dict:
+def read_json(path, *, what: str | None = None, required=(), restore: bool = False) -> dict:
     """A JSON object from ``path``, parsed strictly (``NaN`` and ``Infinity`` refused, as RFC 8259
-    does), with ``required`` top-level keys. Raises ``MissingInput`` or ``FileFormatError``
+    does), with ``required`` top-level keys; ``restore``: the non-finite numbers that
+    :func:`write_json` wrote as null put back (:func:`restore_nonfinite`). Raises ``MissingInput`` or ``FileFormatError``
     (clothjax.errors) naming the file, and the line and column of a syntax error."""
     path = Path(path)
     what = what or path.name
@@ -160,4 +206,4 @@ def read_json(path, *, what: str | None = None, required=()) -> dict:
     missing = [k for k in required if k not in doc]
     if missing:
         raise FileFormatError(f"{path}: not a {what}, lacks keys {missing}")
-    return doc
+    return restore_nonfinite(doc) if restore else doc

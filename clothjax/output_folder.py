@@ -208,16 +208,17 @@ class ResultSet:
     out: the target folder. owned: top-level names this kind of run writes; the previous set's
     other entries are moved into the new set, so pointing a run at a folder of other files
     loses none of them. seed: entries of the current set that a fresh staging
-    folder starts with (hard links; only for files that are replaced, never changed in place).
+    folder starts with (hard links; only for files that are replaced, never changed in place);
+    seed_copy: the same, copied (files a run changes in place, such as an HDF5 store).
     resume: keep a staging folder left by an earlier run (else it is cleared). what: the run's
     name for the lock holder's record. Entering checks, locks and prepares ``stage``; leaving
     releases the lock (staging kept unless committed). Every failure is an :class:`OutputError`.
     """
 
-    def __init__(self, out, *, owned, seed=(), resume: bool = True, what: str | None = None):
+    def __init__(self, out, *, owned, seed=(), seed_copy=(), resume: bool = True, what: str | None = None):
         self.out = _resolve(out)
         self.owned = frozenset(owned)
-        self.seed, self.resume = tuple(seed), resume
+        self.seed, self.seed_copy, self.resume = tuple(seed), tuple(seed_copy), resume
         self.what = what or " ".join([Path(sys.argv[0]).name] + sys.argv[1:])
         n = _names(self.out)
         self.stage, self.ready, self._holder = n["stage"], n["ready"], n["holder"]
@@ -252,6 +253,8 @@ class ResultSet:
             if self.out.is_dir():
                 for name in self.seed:
                     _link_tree(self.out / name, tmp / name)
+                for name in self.seed_copy:
+                    _link_tree(self.out / name, tmp / name, copy=True)
             os.rename(tmp, self.stage)
         _test_write(self.stage, self.out)
 
@@ -280,14 +283,17 @@ class ResultSet:
         self._lock.release()
 
 
-def _link_tree(src: Path, dst: Path) -> None:
-    """Hard-link the file or folder tree ``src`` to ``dst`` (a copy where links are refused)."""
+def _link_tree(src: Path, dst: Path, *, copy: bool = False) -> None:
+    """Hard-link (``copy``: copy) the file or folder tree ``src`` to ``dst`` (a copy where links
+    are refused)."""
     if src.is_dir():
         dst.mkdir(parents=True, exist_ok=True)
         for entry in src.iterdir():
-            _link_tree(entry, dst / entry.name)
+            _link_tree(entry, dst / entry.name, copy=copy)
     elif src.is_file():
         try:
+            if copy:
+                raise OSError
             os.link(src, dst)
         except OSError:
             shutil.copy2(src, dst)

@@ -12,19 +12,18 @@ go on. ``fn`` must be importable by the workers (a module-level function).
 
 from __future__ import annotations
 
-import json
 import traceback
 from pathlib import Path
 from typing import Callable
 
-from clothjax.atomic import write_text
+from clothjax.atomic import read_json, write_json, write_text
 
 
 def _run_one(fn: Callable, name: str, kwargs: dict, folder: str) -> str:
     """Run one job in a worker and write its result file; returns ``name``."""
     folder = Path(folder)
     result = fn(**kwargs)
-    write_text(folder / f"{name}.json", json.dumps(result, indent=1, allow_nan=True))
+    write_json(folder / f"{name}.json", result)      # strict JSON: NaN/inf as null with a <key>_reason
     err = folder / f"{name}.error.txt"
     if err.exists():
         err.unlink()
@@ -32,12 +31,13 @@ def _run_one(fn: Callable, name: str, kwargs: dict, folder: str) -> str:
 
 
 def load_results(folder: Path, names) -> dict[str, dict]:
-    """The results that exist among ``names`` in ``folder``."""
+    """The results that exist among ``names`` in ``folder``, with the non-finite numbers that the
+    strict file wrote as null put back; a damaged file raises ``FileFormatError`` naming it."""
     out = {}
     for n in names:
         p = Path(folder) / f"{n}.json"
         if p.is_file():
-            out[n] = json.loads(p.read_text())
+            out[n] = read_json(p, what="a job's result file", restore=True)
     return out
 
 

@@ -14,6 +14,7 @@ import hashlib
 import json
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from fitting.config import FitConfig, PosteriorConfig, dump_config
 from fitting.model.prepared import Prepared, fingerprint, prepare
 from fitting.optimise.results import FitRun
 
-__all__ = ["prepare", "Prepared", "fit", "FitResult", "posterior", "PosteriorResult"]
+__all__ = ["prepare", "Prepared", "fit", "FitResult", "posterior", "PosteriorResult", "matching_fit", "FIT_FILES"]
 
 
 @dataclass(frozen=True)
@@ -47,10 +48,16 @@ class PosteriorResult:
     results: dict
 
 
+FIT_FILES = ("fit.json", "report.md", "rollout.npz", "frames", "checkpoint", "loss.png", "parameters.png",
+             "residual_per_frame.png", "overlay.png", "uv_residuals.png", "correlation.png")
+"""What a fit writes into its output folder (top-level names)."""
+
+
 def fit(cfg: FitConfig, *, prepared: Prepared | None = None, resume: bool = False, progress: bool = True,
-        write: bool = True) -> FitResult:
+        write: bool = True, out=None) -> FitResult:
     """Fit ``cfg`` (prepared here unless ``prepared`` is given); with ``write``, checkpoint under
-    ``<output>/checkpoint`` and write ``fit.json``, ``report.md``, figures and the rollout."""
+    ``<out>/checkpoint`` and write ``fit.json``, ``report.md``, figures and the rollout into
+    ``out`` (default ``cfg.output_dir``; the command lines give their staging folder)."""
     import jax.numpy as jnp
 
     from fitting.optimise import Checkpoint, best_run, gauss_newton, rollout_at, run_fit
@@ -58,7 +65,7 @@ def fit(cfg: FitConfig, *, prepared: Prepared | None = None, resume: bool = Fals
 
     t_start = time.time()
     capture, scene, free, problem, windows = prepared if prepared is not None else prepare(cfg)
-    out = cfg.output_dir
+    out = cfg.output_dir if out is None else Path(out)
     inputs = {"configuration": dump_config(cfg), "capture": str(capture.path)}
     ck = Checkpoint(out / "checkpoint" if write else None, fingerprint(cfg, capture.path), inputs)
     runs = run_fit(problem, free, cfg.fit.optimiser, windows, checkpoint=ck, resume=resume, progress=progress)
@@ -80,25 +87,34 @@ def fit(cfg: FitConfig, *, prepared: Prepared | None = None, resume: bool = Fals
         markdown.write_report(out, doc, scene, problem, free, best, xs)
         fit_json.write_json(out / "fit.json", doc)
     return FitResult(doc=doc, theta=np.asarray(theta), cov_theta=np.asarray(unc["cov_theta"]),
-                     s2=float(unc["noise_scale_squared"]), runs=tuple(runs), rollout=rollout)
+                     s2=float(unc["noise_scale_used"]), runs=tuple(runs), rollout=rollout)
 
 
-def _fit_for_posterior(cfg: FitConfig, prepared: Prepared, *, progress: bool):
-    """θ̂, the Laplace covariance and s² of this configuration's fit: from ``fit.json`` in the
-    output folder when it was written for the same configuration, else fitted now."""
-    from fitting.posterior.sampling import laplace_from_fit
+def matching_fit(cfg: FitConfig, folder) -> dict | None:
+    """``<folder>/fit.json`` when it was written for ``cfg`` (the posterior section aside), else
+    None; a damaged fit.json raises :class:`~clothjax.errors.FileFormatError` naming it."""
     from fitting.report.fit_json import read_fit_json
 
-    path = cfg.output_dir / "fit.json"
-    if path.is_file():
-        doc = read_fit_json(path)
-        mine = {k: v for k, v in dump_config(cfg).items() if k != "posterior"}
-        theirs = {k: v for k, v in doc.get("configuration", {}).items() if k != "posterior"}
-        if mine == theirs:
-            return doc, laplace_from_fit(doc, prepared.free)
-        if progress:
-            print(f"{path} was written for another configuration: fitting again", flush=True)
-    return _laplace_of(fit(cfg, prepared=prepared, progress=progress), prepared)
+    path = Path(folder) / "fit.json"
+    if not path.is_file():
+        return None
+    doc = read_fit_json(path)
+    mine = {k: v for k, v in dump_config(cfg).items() if k != "posterior"}
+    theirs = {k: v for k, v in doc.get("configuration", {}).items() if k != "posterior"}
+    return doc if mine == theirs else None
+
+
+def _fit_for_posterior(cfg: FitConfig, prepared: Prepared, out: Path, *, progress: bool):
+    """θ̂, the Laplace covariance and s² of this configuration's fit: from ``fit.json`` in
+    ``out`` when it was written for the same configuration, else fitted now (into ``out``)."""
+    from fitting.posterior.sampling import laplace_from_fit
+
+    doc = matching_fit(cfg, out)
+    if doc is not None:
+        return doc, laplace_from_fit(doc, prepared.free)
+    if progress and (out / "fit.json").is_file():
+        print(f"{out / 'fit.json'} was written for another configuration: fitting again", flush=True)
+    return _laplace_of(fit(cfg, prepared=prepared, progress=progress, out=out), prepared)
 
 
 def _laplace_of(result: FitResult, prepared: Prepared):
@@ -112,26 +128,27 @@ def _laplace_of(result: FitResult, prepared: Prepared):
 
 
 def posterior(cfg: FitConfig, *, prepared: Prepared | None = None, fit_result: FitResult | None = None,
-              resume: bool = False, progress: bool = True) -> PosteriorResult:
+              resume: bool = False, progress: bool = True, out=None) -> PosteriorResult:
     """Sample the posterior of ``cfg``'s free constants around its fit (``fit_result``, else
     ``fit.json`` when it matches, else a fit now), analyse the chains, write ``posterior.h5``,
-    ``posterior.json``, ``posterior.md`` and figures beside the fit's files."""
+    ``posterior.json``, ``posterior.md`` and figures beside the fit's files in ``out``
+    (default ``cfg.output_dir``)."""
     from fitting.posterior.density import build_density
     from fitting.posterior.report import write_outputs
     from fitting.posterior.sampling import analyse, check_config, sample_posterior
 
     post = cfg.posterior or PosteriorConfig()
+    out = cfg.output_dir if out is None else Path(out)
     check_config(cfg)
     prepared = prepared if prepared is not None else prepare(cfg)
     capture, scene, free, problem, windows = prepared
     if fit_result is not None:
         doc_fit, (theta_hat, cov_fit, s2_fit) = _laplace_of(fit_result, prepared)
     else:
-        doc_fit, (theta_hat, cov_fit, s2_fit) = _fit_for_posterior(cfg, prepared, progress=progress)
+        doc_fit, (theta_hat, cov_fit, s2_fit) = _fit_for_posterior(cfg, prepared, out, progress=progress)
     density = build_density(post, free, problem, fit_s2=s2_fit)
     s2 = {"fixed": 1.0, "estimated": s2_fit, "sampled": s2_fit}[post.noise]
     cov_theta = cov_fit * (s2 / s2_fit)
-    out = cfg.output_dir
     out.mkdir(parents=True, exist_ok=True)
     fp = hashlib.sha1((fingerprint(cfg, capture.path) + json.dumps(list(map(float, theta_hat)))).encode()).hexdigest()
     t0 = time.time()

@@ -5,6 +5,9 @@ The command line only: it reads the configuration (:mod:`fitting.config`), runs 
 ``posterior:`` section) and prints the summary. The fit writes ``fit.json``, ``report.md``
 with figures, ``rollout.npz`` and OBJ frames into the output folder; every step is
 checkpointed under ``<output>/checkpoint`` and ``--resume`` continues an interrupted fit.
+The folder is checked and locked before any work and written as one set: the run works in
+``.<output>.staging`` beside it (where ``--resume`` finds a killed run's checkpoint) and swaps
+the complete set in at the end (:mod:`clothjax.output_folder`).
 ``--dry-run`` prints the resolved configuration and the scene and fits nothing; without the
 capture it prints the configuration and the command that makes the capture.
 
@@ -34,23 +37,45 @@ def _capture_missing(cfg) -> str | None:
     return f"capture: not found at {path}; make it with: " + " && ".join(steps)
 
 
+def _output_set(cfg, *, resume: bool, what: str):
+    """The run's output folder as one locked result set (clothjax.output_folder): checked and
+    test-written now, written through a staging folder beside it that ``--resume`` continues
+    (seeded with the current set's checkpoint and posterior store), swapped in whole at the end."""
+    from clothjax.output_folder import ResultSet
+
+    from fitting.pipeline import FIT_FILES
+    from fitting.posterior.report import POSTERIOR_FILES
+
+    return ResultSet(cfg.output_dir, owned=FIT_FILES + POSTERIOR_FILES, resume=resume, what=what,
+                     seed=("checkpoint",) if resume else (), seed_copy=("posterior.h5",) if resume else ())
+
+
 def _dry_run(cfg) -> int:
+    from clothjax.output_folder import check_output_folder
+
     from fitting.config import dump_config
+    from fitting.model.capture_data import load_capture_data
+    from fitting.model.prepared import rollout_estimate
     from fitting.pipeline import prepare
 
     print(yaml.safe_dump(dump_config(cfg), sort_keys=False), end="")
+    check_output_folder(cfg.output_dir)
     missing = _capture_missing(cfg)
     if missing is not None:
         print(f"--- {missing}")
-        print(f"output: {cfg.output_dir}")
+        print(f"output: {cfg.output_dir} (writable, not in use)")
         return 0
+    capture = load_capture_data(cfg.capture, cfg.capture_path)
+    for note in capture.notes:
+        print(f"warning: {note}")
+    print(f"--- estimate: {rollout_estimate(cfg, capture).describe()}", flush=True)
     _, scene, free, problem, windows = prepare(cfg)
     print("--- scene ---")
     print(scene.describe())
     print(f"free: {list(free.names)}" + (f" + {free.n_correction} correction coefficients"
                                          if free.n_correction else ""))
     print(f"residuals: {problem.n_residuals}; windows (fitted frames): {windows}")
-    print(f"output: {cfg.output_dir}")
+    print(f"output: {cfg.output_dir} (writable, not in use)")
     return 0
 
 
@@ -78,13 +103,20 @@ def _main(argv=None) -> int:
     from fitting.pipeline import fit, posterior, prepare
     from fitting.report.summary import print_summary
 
-    prepared = prepare(cfg)
-    fitted = fit(cfg, prepared=prepared, resume=a.resume, progress=not a.quiet)
+    with _output_set(cfg, resume=a.resume, what="python -m fitting.run " + " ".join(argv or sys.argv[1:])) as rs:
+        if rs.recovered:
+            print(f"note: {rs.recovered}")
+        prepared = prepare(cfg)
+        fitted = fit(cfg, prepared=prepared, resume=a.resume, progress=not a.quiet, out=rs.stage)
+        res = None
+        if cfg.posterior is not None:           # a posterior section: sample after the fit
+            res = posterior(cfg, prepared=prepared, fit_result=fitted, resume=a.resume, progress=not a.quiet,
+                            out=rs.stage)
+        rs.commit()
     print_summary(fitted.doc, cfg.output_dir)
-    if cfg.posterior is not None:           # a posterior section: sample after the fit
+    if res is not None:
         from fitting.posterior.report import print_summary as print_posterior
 
-        res = posterior(cfg, prepared=prepared, fit_result=fitted, resume=a.resume, progress=not a.quiet)
         print_posterior(res.doc, cfg.output_dir)
     return 0
 

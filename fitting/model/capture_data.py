@@ -33,11 +33,13 @@ class FrameData:
 
 @dataclass(frozen=True)
 class CaptureData:
-    """The selected frames in time order, the frames left out with why, and the file."""
+    """The selected frames in time order, the frames left out with why, the file, and ``notes``:
+    what reading it dropped (non-finite rows, :func:`capture.outputs.read_capture`), in words."""
 
     path: Path
     frames: tuple[FrameData, ...]
     skipped: dict[int, str] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
 
     @property
     def times(self) -> np.ndarray:
@@ -93,7 +95,7 @@ def load_capture_data(cfg: CaptureConfig, path: Path) -> CaptureData:
     if frames[0].dense_uv.shape[0] == 0:
         raise ConfigError(f"capture.frames: frame {frames[0].number} of {file} (the first fitted frame, which "
                           "places the initial state) has no pixel with both (u,v) and a 3D point")
-    return CaptureData(path=file, frames=tuple(frames), skipped=skipped)
+    return CaptureData(path=file, frames=tuple(frames), skipped=skipped, notes=tuple(data["load_notes"]))
 
 
 def _ranges(numbers: list[int]) -> str:

@@ -61,10 +61,26 @@ def pinv_or_nan(A: np.ndarray, **pinv_kw) -> np.ndarray:
     return np.linalg.pinv(A, hermitian=True, **pinv_kw)
 
 
+def noise_scale(rss: float, n: int, p: int) -> tuple[float | None, str | None]:
+    """s² = ‖r‖²/(N − p) and None, or None and why not: with fewer than one degree of freedom
+    per fitted parameter (N − p < p) the residuals cannot say how large the noise is, so
+    no noise scale is reported and the standard errors take each term's ``noise_mm`` as the
+    noise (s² = 1)."""
+    dof = n - p
+    if p and dof < p:
+        return None, (f"{n} residuals for {p} fitted parameters leave {dof} degree(s) of freedom, fewer than one "
+                      f"per parameter: no noise scale is estimated, and the standard errors take each term's "
+                      f"noise_mm as the noise (s² = 1)")
+    if not math.isfinite(rss):
+        return None, "the residuals are not finite: no noise scale, standard errors with s² = 1"
+    return rss / max(dof, 1), None
+
+
 def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=None) -> dict:
     """The uncertainty summary at θ (JSON-able): per-constant value, SE, relative SE, 95 %
     interval, verdict and ``at_bound`` ("lower", "upper" or None); the correlation matrix; the eigen-decomposition of the constants'
-    information matrix; N, p, s² and the condition number; and ``cov_theta`` (p, p), the
+    information matrix; N, p, s² (None with ``noise_scale_note`` saying why, :func:`noise_scale`),
+    the s² the errors used, and the condition number; and ``cov_theta`` (p, p), the
     constants' Laplace covariance in θ (an array, not written to ``fit.json``). ``r`` and ``J``
     at θ over the whole window are computed if not given."""
     theta = jnp.asarray(theta)
@@ -73,16 +89,16 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
     r, J = np.asarray(r), np.asarray(J)
     active = (r != 0) | np.any(J != 0, axis=1)
     N, p = int(active.sum()), J.shape[1]
-    dof = max(N - p, 1)
-    s2 = float(r @ r / dof)
+    s2, dof_note = noise_scale(float(r @ r), N, p)
+    s2_used = 1.0 if s2 is None else s2
     JtJ = J.T @ J
-    cov = s2 * pinv_or_nan(JtJ, rcond=1e-14) if p else np.zeros((0, 0))
+    cov = s2_used * pinv_or_nan(JtJ, rcond=1e-14) if p else np.zeros((0, 0))
     nc = len(free.names)
     cov_c = cov[:nc, :nc]
     se = np.sqrt(np.clip(np.diag(cov_c), 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov_c / np.outer(se, se)
-    info = pinv_or_nan(cov_c / s2) if nc else np.zeros((0, 0))
+    info = pinv_or_nan(cov_c / s2_used) if nc else np.zeros((0, 0))
     lam, vec = np.linalg.eigh(info) if nc and np.all(np.isfinite(info)) else (np.full(nc, np.nan), np.full((nc, nc), np.nan))
     th, (b_lo, b_hi) = np.asarray(theta), free.theta_bounds()
     values, se_nat, rel = free.values(th), free.natural_se(th, se), free.relative_se(th, se)
@@ -98,5 +114,6 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
     return {"constants": constants, "names": list(free.names),
             "correlation": np.nan_to_num(corr).tolist(), "information_eigen": eig,
             "weakest_combination": eig[0]["combination"] if eig else None,
-            "n_residuals": N, "n_parameters": p, "noise_scale_squared": s2, "cov_theta": cov_c,
+            "n_residuals": N, "n_parameters": p, "noise_scale_squared": s2, "noise_scale_used": s2_used,
+            "noise_scale_note": dof_note, "cov_theta": cov_c,
             "condition_number": float(lam[-1] / lam[0]) if nc and lam[0] > 0 else math.inf}

@@ -31,8 +31,21 @@ def _main(argv=None) -> int:
     from fitting.pipeline import posterior
     from fitting.posterior.report import print_summary
 
+    from clothjax.output_folder import ResultSet
+
+    from fitting.pipeline import FIT_FILES, matching_fit
+    from fitting.posterior.report import POSTERIOR_FILES
+
     cfg = load_config(a.config)
-    res = posterior(cfg, resume=a.resume, progress=not a.quiet)
+    # the fit's files go into the new set unchanged where they match the configuration
+    reuse = cfg.output_dir.is_dir() and matching_fit(cfg, cfg.output_dir) is not None
+    with ResultSet(cfg.output_dir, owned=POSTERIOR_FILES + (FIT_FILES if not reuse else ()), resume=a.resume,
+                   seed=FIT_FILES if reuse else (), seed_copy=("posterior.h5",) if a.resume else (),
+                   what="python -m fitting.posterior " + " ".join(argv or sys.argv[1:])) as rs:
+        if rs.recovered:
+            print(f"note: {rs.recovered}")
+        res = posterior(cfg, resume=a.resume, progress=not a.quiet, out=rs.stage)
+        rs.commit()
     print_summary(res.doc, cfg.output_dir)
     return 0
 

@@ -31,7 +31,8 @@ import emcee
 import numpy as np
 from tqdm.auto import tqdm
 
-from clothjax.errors import CheckpointMismatch
+from clothjax.errors import CheckpointMismatch, FileFormatError
+from clothjax.h5_check import open_h5
 
 MOVES = ("stretch", "de")
 """emcee's proposals: ``stretch`` (Goodman & Weare's stretch move, emcee's default) or ``de``
@@ -129,6 +130,20 @@ def _read_attrs(backend) -> dict:
         return dict(f[backend.name].attrs)
 
 
+def usable_store(path: Path, *, resume: bool) -> None:
+    """Check that an existing sample store ``path`` opens as HDF5. A damaged or foreign one
+    raises :class:`~clothjax.errors.FileFormatError` naming it with ``resume`` (its chains are
+    what would be continued); without, it is removed, since a fresh run starts over anyway."""
+    if not path.exists():
+        return
+    try:
+        open_h5(path, what="a posterior sample store (posterior.h5)").close()
+    except FileFormatError as exc:
+        if resume:
+            raise FileFormatError(f"{exc}; remove it or run without --resume") from None
+        path.unlink()
+
+
 def run_emcee(log_prob: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, path: Path, group: str, *,
               max_steps: int, check_every: int = 100, tau_factor: float = 50.0, tau_rtol: float = 0.01,
               moves: str = "stretch", seed: int = 0, fingerprint: str = "", resume: bool = False,
@@ -145,6 +160,7 @@ def run_emcee(log_prob: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, path
     W, D = p0.shape
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    usable_store(path, resume=resume)
     backend = emcee.backends.HDFBackend(str(path), name=group)
     fresh = True
     if resume and path.is_file() and backend.initialized:

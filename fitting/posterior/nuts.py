@@ -100,6 +100,9 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
                      steps=np.stack([o[2] for o in outs]), divergent=np.stack([o[3] for o in outs]),
                      step_size=np.asarray(sizes), seconds=seconds, compile_seconds=compile_s)
     if path is not None:
+        from fitting.posterior.emcee import usable_store
+
+        usable_store(Path(path), resume=False)      # the draws are written afresh
         with h5py.File(path, "a") as h:
             if "nuts" in h:
                 del h["nuts"]

@@ -17,6 +17,8 @@ import numpy as np  # noqa: E402
 from clothjax.atomic import write_figure, write_json, write_text  # noqa: E402
 
 RESULT_FILES = ("posterior.h5", "posterior.json", "posterior.md")
+POSTERIOR_FILES = RESULT_FILES + ("corner.png", "marginals.png", "trace.png", "tau.png")
+"""What a posterior writes into its output folder (top-level names)."""
 
 
 def _save(fig, path: Path) -> None:

@@ -70,6 +70,8 @@ def laplace_from_fit(doc: dict, free) -> tuple[np.ndarray, np.ndarray, float]:
     theta = np.asarray(start["stages"][-1]["theta"], float)[:len(free.names)]
     se = [doc["constants"][name]["se_log" if lg else "se"] for name, lg in zip(free.names, free.log)]
     s2 = doc["noise_scale_squared"]
+    if s2 is None:               # not estimated (too few degrees of freedom): the errors used s² = 1
+        s2 = doc.get("noise_scale_used")
     return theta, laplace_start(se, doc["correlation"]["matrix"]), math.nan if s2 is None else float(s2)
 
 

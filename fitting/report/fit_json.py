@@ -48,7 +48,8 @@ def fit_json(cfg: FitConfig, scene: Scene, free: FreeParameters, runs: list[FitR
         "name": cfg.name,
         "configuration": dump_config(cfg),
         "capture": {"path": str(scene.capture.path), "frames": scene.capture.numbers,
-                    "skipped_frames": {str(k): v for k, v in scene.capture.skipped.items()}},
+                    "skipped_frames": {str(k): v for k, v in scene.capture.skipped.items()},
+                    "notes": list(getattr(scene.capture, "notes", ()))},
         "converged": converged,
         "result": final.code,
         "stop_reason": final.reason,
@@ -59,6 +60,9 @@ def fit_json(cfg: FitConfig, scene: Scene, free: FreeParameters, runs: list[FitR
         "information_eigen": uncertainty["information_eigen"],
         "weakest_combination": uncertainty["weakest_combination"],
         "noise_scale_squared": uncertainty["noise_scale_squared"],
+        **({"noise_scale_squared_reason": uncertainty["noise_scale_note"]}
+           if uncertainty.get("noise_scale_note") else {}),
+        "noise_scale_used": uncertainty.get("noise_scale_used", uncertainty["noise_scale_squared"]),
         "n_residuals": uncertainty["n_residuals"],
         "condition_number": uncertainty["condition_number"],
         "residuals": residuals,
@@ -81,18 +85,13 @@ FIT_JSON_KEYS = ("configuration", "converged", "constants", "correlation", "nois
 
 
 def read_fit_json(path: Path) -> dict:
-    """A ``fit.json`` document, checked for the keys a posterior reads; raises
-    :class:`~clothjax.errors.FileFormatError` naming the file and what is wrong."""
-    import json
-
+    """A ``fit.json`` document (strict JSON; its non-finite numbers put back), checked for the
+    keys a posterior reads; raises :class:`~clothjax.errors.FileFormatError` naming the file
+    and what is wrong."""
+    from clothjax.atomic import read_json
     from clothjax.errors import FileFormatError
 
     try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise FileFormatError(f"{path}: not a readable fit.json ({type(exc).__name__}: {exc}); remove it to fit "
-                              "again") from None
-    missing = [k for k in FIT_JSON_KEYS if not isinstance(doc, dict) or k not in doc]
-    if missing:
-        raise FileFormatError(f"{path}: a fit.json without the key(s) {missing}; remove it to fit again")
-    return doc
+        return read_json(path, what="fit.json", required=FIT_JSON_KEYS, restore=True)
+    except FileFormatError as exc:
+        raise FileFormatError(f"{exc}; remove it to fit again") from None

@@ -65,10 +65,17 @@ def write_report(out: Path, doc: dict, scene: Scene, problem: Problem, free: Fre
                   "as a limit."]
     if doc["fixed"]:
         lines += ["", "Fixed: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in doc["fixed"].items()) + "."]
-    lines += ["", "Standard errors are Gauss–Newton's, s²(JᵀJ)⁻¹ at the optimum, with the noise scale s² = "
-              f"{doc['noise_scale_squared']:.4g} (in units of each term's noise_mm²) estimated from the "
-              f"{doc['n_residuals']} residuals. Intervals are for the model as simulated (this dt and integrator): "
-              "damping constants absorb the integrator's numerical damping."]
+    if doc["noise_scale_squared"] is None:
+        noise = (f"with s² = 1 (each term's noise_mm taken as its noise): "
+                 f"{doc.get('noise_scale_squared_reason', 'no noise scale was estimated')}.")
+    else:
+        noise = (f"with the noise scale s² = {doc['noise_scale_squared']:.4g} (in units of each term's noise_mm²) "
+                 f"estimated from the {doc['n_residuals']} residuals.")
+    lines += ["", "Standard errors are Gauss–Newton's, s²(JᵀJ)⁻¹ at the optimum, " + noise + " Intervals are for "
+              "the model as simulated (this dt and integrator): damping constants absorb the integrator's "
+              "numerical damping."]
+    for note in doc.get("capture", {}).get("notes", []):
+        lines += ["", f"**Capture:** {note}"]
     if doc["weakest_combination"]:
         eig = doc["information_eigen"]
         lines += ["", f"Weakest-determined combination (smallest eigenvalue {eig[0]['eigenvalue']:.3g} of the "

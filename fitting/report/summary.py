@@ -16,5 +16,9 @@ def print_summary(doc: dict, out: Path | None) -> None:
         print(f"  residual {t}: {v['rms_mm']:.3f} mm RMS over {v['count']} observations")
     if doc["weakest_combination"]:
         print(f"  weakest-determined combination: {doc['weakest_combination']}")
+    if doc.get("noise_scale_squared_reason"):
+        print(f"warning: {doc['noise_scale_squared_reason']}")
+    for note in doc.get("capture", {}).get("notes", []):
+        print(f"warning: {note}")
     if out is not None:
         print(f"wrote {out}/fit.json, report.md, rollout.npz, frames/")

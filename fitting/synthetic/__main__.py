@@ -24,9 +24,14 @@ def _main(argv=None) -> int:
     from clothjax.runtime import setup_jax
 
     setup_jax()
-    from fitting.synthetic.truth import load_truth, write_synthetic
+    from clothjax.estimate import check_fits
+    from clothjax.output_folder import check_output_folder
+
+    from fitting.synthetic.truth import load_truth, truth_cost, write_synthetic
 
     cfg = load_truth(a.truth)
+    check_output_folder(a.out)
+    check_fits(truth_cost(cfg), where=f"{a.truth}: cloth.patches")
     write_synthetic(cfg, Path(a.out), progress=not a.quiet)
     print(f"wrote {a.out} (truth.json, truth_rollout.npz, "
           + ("capture folder for capture.run)" if cfg.render else "capture_out/capture.npz)"))

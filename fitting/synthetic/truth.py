@@ -23,7 +23,6 @@ the rest Table 3.1), ``simulation`` (``dt``, solver), ``frames`` (``count``, ``f
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -83,6 +82,16 @@ class TruthConfig(_Frozen):
     features: FeatureSampling = FeatureSampling()
     dense: DenseSampling = DenseSampling()
     render: RenderConfig | None = None
+
+
+def truth_cost(cfg: TruthConfig):
+    """The truth rollout's cost (clothjax.estimate) from ``cloth.patches``, the frames and ``dt``
+    (and the settling time), before anything is built."""
+    from clothjax.estimate import rollout_cost
+
+    nu, nv = cfg.cloth.patches
+    seconds = (cfg.frames.count - 1) / cfg.frames.fps + cfg.settle
+    return rollout_cost((nu + 1) * (nv + 1), max(1, int(round(seconds / cfg.simulation.dt))), cfg.frames.count)
 
 
 def load_truth(path: Path | str) -> TruthConfig:
@@ -198,7 +207,7 @@ def sampled_capture(cfg: TruthConfig, truth: dict) -> dict:
 def write_synthetic(cfg: TruthConfig, out: Path, *, progress: bool = True) -> Path:
     """Simulate ``cfg`` and write the capture (folder or ``capture_out/capture.npz``) and
     ``truth.json`` / ``truth_rollout.npz`` into ``out``."""
-    from clothjax.atomic import savez, write_text
+    from clothjax.atomic import savez, write_json
     from capture.outputs import write_capture
 
     out = Path(out)
@@ -217,9 +226,9 @@ def write_synthetic(cfg: TruthConfig, out: Path, *, progress: bool = True) -> Pa
                                noise=r.noise, seed=r.seed, progress=progress)
     savez(out / "truth_rollout.npz", times=truth["times"], x=truth["x"], uv=np.asarray(mesh.uv),
           faces=np.asarray(mesh.faces))
-    write_text(out / "truth.json", json.dumps({
+    write_json(out / "truth.json", {
         "name": cfg.name, "constants": truth["params"].as_dict(), "dt": cfg.simulation.dt,
         "integrator": cfg.simulation.integrator, "jacobian": cfg.simulation.jacobian,
         "frames": cfg.frames.count, "fps": cfg.frames.fps,
-        "config": cfg.model_dump(mode="json")}, indent=2))
+        "config": cfg.model_dump(mode="json")}, indent=2)
     return out
