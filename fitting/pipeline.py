@@ -49,7 +49,7 @@ class PosteriorResult:
 
 
 FIT_FILES = ("fit.json", "report.md", "rollout.npz", "frames", "checkpoint", "loss.png", "parameters.png",
-             "residual_per_frame.png", "overlay.png", "uv_residuals.png", "correlation.png")
+             "residual_per_frame.png", "overlay.png", "uv_residuals.png", "correlation.png", "fit.gif")
 """What a fit writes into its output folder (top-level names)."""
 
 
