@@ -14,30 +14,35 @@ captured frames are reused when they are already there.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
+
+from clothjax.atomic import read_json
+from clothjax.errors import cli_errors
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "swing"
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fitting.demo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="results/demo", help="output folder (default results/demo)")
     ap.add_argument("--example", default=str(EXAMPLE), help="folder with truth.yaml and fabric.yaml")
+    ap.add_argument("--debug", action="store_true", help="show the traceback of an input error")
     a = ap.parse_args(argv)
 
+    from clothjax.output_folder import ResultSet, check_output_folder
     from clothjax.runtime import setup_jax
 
     setup_jax()                             # before JAX's backend starts
     from capture.run import main as capture_main
 
     from fitting.config import load_config
-    from fitting.pipeline import fit
+    from fitting.pipeline import FIT_FILES, fit
     from fitting.report.summary import print_summary
     from fitting.synthetic import load_truth, write_synthetic
 
     out, example = Path(a.out), Path(a.example)
+    check_output_folder(out / "fit")
     data = out / "data"
     if not (data / "truth.json").is_file():
         print(f"[1/3] synthetic capture of {example / 'truth.yaml'} -> {data}")
@@ -53,9 +58,11 @@ def main(argv=None) -> int:
     cfg = cfg.model_copy(update={"capture": cfg.capture.model_copy(update={"path": (data / "capture_out").resolve()}),
                                  "output": (out / "fit").resolve()})
     print(f"[3/3] python -m fitting.run {example / 'fabric.yaml'} (capture and output under {out})")
-    doc = fit(cfg).doc
+    with ResultSet(cfg.output_dir, owned=FIT_FILES, what="python -m fitting.demo") as rs:
+        doc = fit(cfg, out=rs.stage).doc
+        rs.commit()
     print_summary(doc, cfg.output_dir)
-    truth = json.loads((data / "truth.json").read_text())
+    truth = read_json(data / "truth.json", what="truth.json", required=("constants", "dt"))
     print(f"\nrecovered (fit at dt = {cfg.simulation.dt} s) against the truth (simulated at dt = {truth['dt']} s):")
     print(f"  {'constant':10s} {'truth':>10s} {'fitted':>10s} {'± SE':>9s} {'error':>8s}")
     for name, c in doc["constants"].items():
@@ -66,6 +73,11 @@ def main(argv=None) -> int:
           "capture's errors: its (u,v) pre-strain the placed initial state by about 0.5 %, against at most "
           "about 0.7 % of strain from gravity. See fitting/README.md, \"What limits a fit\".")
     return 0
+
+
+def main(argv=None) -> int:
+    """The command line; an input error is ``error: …`` and exit 2 (``--debug``: its traceback)."""
+    return cli_errors(_main, argv)
 
 
 if __name__ == "__main__":
