@@ -16,7 +16,6 @@ recall (worst frame) and parameterised share.  Writes ``--out/options.json``.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +91,7 @@ def main(argv=None) -> None:
         texts.append(table(f"{name} ({frames_of(a, name)} frames, {a.size[0]}x{a.size[1]})", rows))
         print(texts[-1])
     print("\n" + "\n\n".join(texts))
-    atomic.write_text(out / "options.json", json.dumps(results, indent=2, default=float))
+    atomic.write_json(out / "options.json", results, indent=2)
     print(f"wrote {out / 'options.json'}")
 
 

@@ -146,7 +146,7 @@ def main(argv=None) -> None:
     results = [sequence(name, out, frames=frames_of(a, name), size=a.size, options=opts, reuse=a.reuse)
                for name in SEQUENCES if name not in skip]
     print("\n" + "\n\n".join(r["targets_text"] for r in results))
-    atomic.write_text(out / "benchmark.json", json.dumps(results, indent=2, default=float))
+    atomic.write_json(out / "benchmark.json", results, indent=2)
     print(f"wrote {out / 'benchmark.json'}")
 
 

@@ -26,7 +26,6 @@ Pairs with a ratio more than 4 MADs from the median (wrong matches) are left out
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -118,7 +117,8 @@ def main(argv=None) -> int:
     mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0] if key not in ("frame", "features")}
     print("mean " + ", ".join(f"{key} {v:+.4g}" for key, v in mean.items()))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.json).write_text(json.dumps({"data": str(data), "frames": rows, "mean": mean}, indent=1))
+    from clothjax import atomic  # the package is imported after JAX is set up
+    atomic.write_json(a.json, {"data": str(data), "frames": rows, "mean": mean})
     return 0
 
 

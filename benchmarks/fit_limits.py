@@ -116,7 +116,8 @@ def main(argv=None) -> int:
                    "loss_at_truth": float(loss(theta_truth)), "loss_at_fit": float(loss(jnp.asarray(best.final.theta)))}
             out["fits"][f"{label}/{start}"] = row
             print(label, start, json.dumps(row), flush=True)
-            Path(a.json).write_text(json.dumps(out, indent=1))
+            from clothjax import atomic  # the package is imported after JAX is set up
+            atomic.write_json(a.json, out)
     print(f"wrote {a.json}")
     return 0
 

@@ -278,7 +278,8 @@ def main(argv=None) -> int:
         t = time.time()
         res = PARTS[p](out)
         res["wall_seconds"] = time.time() - t
-        (out / f"target{p}.json").write_text(json.dumps(res, indent=1, default=float))
+        from clothjax import atomic  # the package is imported after JAX is set up
+        atomic.write_json(out / f"target{p}.json", res)
     return 0
 
 

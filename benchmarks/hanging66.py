@@ -235,8 +235,8 @@ def main(argv=None):
         results[name] = _run_part(name, args)
         print(json.dumps(results[name], indent=2), flush=True)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=2)
+        from clothjax import atomic  # the package is imported after JAX is set up
+        atomic.write_json(args.json, results, indent=2)
 
 
 if __name__ == "__main__":

@@ -161,8 +161,8 @@ def main(argv=None):
     text = json.dumps(result, indent=1)
     print(text)
     if args.json:
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+        from clothjax import atomic  # the package is imported after JAX is set up
+        atomic.write_json(args.json, result)
 
 
 if __name__ == "__main__":

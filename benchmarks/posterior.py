@@ -160,7 +160,8 @@ def main(argv=None) -> dict:
                                                "ess_per_second")}
             print(f"nuts: {out['nuts']}", flush=True)
     if a.json:
-        a.json.write_text(json.dumps(out, indent=2))
+        from clothjax import atomic  # the package is imported after JAX is set up
+        atomic.write_json(a.json, out, indent=2)
     print(json.dumps(out, indent=2))
     return out
 

@@ -186,8 +186,8 @@ def main(argv=None):
     if "gradient" in parts:
         out["gradient"] = _gradient(cj, smoothings, args.repeats)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+        from clothjax import atomic  # the package is imported after JAX is set up
+        atomic.write_json(args.json, out)
 
 
 if __name__ == "__main__":
