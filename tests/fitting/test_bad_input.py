@@ -192,32 +192,50 @@ def test_damaged_sample_store_blocks_only_resume(tmp_path):
 STEPS = 6
 
 
-def _fake_fit(cfg, *, prepared=None, resume=False, progress=True, out=None, write=True):
-    """A stand-in for the fit with fitting.pipeline.fit's outputs and checkpoint: STEPS steps of
-    0.05 s, each checkpointed, resumed from the checkpoint with ``resume``."""
-    ck = out / "checkpoint" / "progress.json"
+def _steps(cfg, out, store: str, resume: bool) -> None:
+    """STEPS steps of 0.05 s, each saved to ``out/store``, continued from it with ``resume`` when
+    it was saved for the same configuration (the fingerprint check)."""
+    ck = out / store
     saved = json.loads(ck.read_text()) if resume and ck.is_file() else {}
-    k = saved["k"] if saved.get("density") == cfg.cloth.density else 0      # the fingerprint check
+    k = saved["k"] if saved.get("density") == cfg.cloth.density else 0
     while k < STEPS:
         time.sleep(0.05)
         k += 1
         atomic.write_json(ck, {"k": k, "density": cfg.cloth.density})
+
+
+def _fake_fit(cfg, *, prepared=None, resume=False, progress=True, out=None, write=True):
+    """A stand-in for fitting.pipeline.fit: its checkpoint, fit.json and report.md."""
+    _steps(cfg, out, "checkpoint/progress.json", resume)
     atomic.write_json(out / "fit.json", {"name": cfg.name, "value": STEPS * 1.5, "stamp": cfg.cloth.density})
     atomic.write_text(out / "report.md", f"density {cfg.cloth.density}\n")
     return type("Fitted", (), {"doc": {}})()
 
 
-def test_kill_at_any_moment_leaves_one_complete_set_and_resume_finishes(swing_capture, tmp_path, monkeypatch):
+def _fake_posterior(cfg, *, prepared=None, fit_result=None, resume=False, progress=True, out=None):
+    """A stand-in for fitting.pipeline.posterior: its sample store, posterior.json and .md."""
+    _steps(cfg, out, "posterior.h5", resume)
+    atomic.write_json(out / "posterior.json", {"name": cfg.name, "stamp": cfg.cloth.density})
+    atomic.write_text(out / "posterior.md", f"density {cfg.cloth.density}\n")
+    return type("Sampled", (), {"doc": {}})()
+
+
+@pytest.mark.parametrize("cli", ["fitting.run", "fitting.posterior"])
+def test_kill_at_any_moment_leaves_one_complete_set_and_resume_finishes(cli, swing_capture, tmp_path, monkeypatch):
     monkeypatch.setattr(fitting.pipeline, "fit", _fake_fit)
+    monkeypatch.setattr(fitting.pipeline, "posterior", _fake_posterior)
     monkeypatch.setattr(fitting.pipeline, "prepare", lambda cfg: None)
     monkeypatch.setattr("fitting.report.summary.print_summary", lambda doc, out: None)
+    monkeypatch.setattr("fitting.posterior.report.print_summary", lambda doc, out: None)
+    main, result, report = ((run_cli.main, "fit.json", "report.md") if cli == "fitting.run"
+                            else (posterior_main, "posterior.json", "posterior.md"))
     out = tmp_path / "out"
 
     def fabric_with(density):
         return str(_fabric(swing_capture, tmp_path, cloth={"size": [0.4, 0.4], "patches": [4, 4], "density": density}))
 
-    assert run_cli.main([fabric_with(0.1), "--quiet"]) == 0
-    previous = json.loads((out / "fit.json").read_text())
+    assert main([fabric_with(0.1), "--quiet"]) == 0
+    previous = json.loads((out / result).read_text())
     new = dict(previous, stamp=0.2)
     seen = set()
     for delay in (0.05, 0.15, 0.25, 0.35, 0.5, 0.8):
@@ -226,18 +244,18 @@ def test_kill_at_any_moment_leaves_one_complete_set_and_resume_finishes(swing_ca
             pid = os.fork()
         if pid == 0:
             try:
-                run_cli.main([fabric_with(0.2), "--quiet", "--resume"])
+                main([fabric_with(0.2), "--quiet", "--resume"])
             finally:
                 os._exit(0)
         time.sleep(delay)
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
-        doc = atomic.read_json(out / "fit.json")          # strict
+        doc = atomic.read_json(out / result)              # strict
         assert doc in (previous, new), f"killed after {delay} s: {out} holds a mix"
-        assert (out / "report.md").read_text() == f"density {doc['stamp']}\n" and (out / MARKER).is_file()
+        assert (out / report).read_text() == f"density {doc['stamp']}\n" and (out / MARKER).is_file()
         seen.add(doc["stamp"])
         if doc == new:                                    # finished: start the next kill from the old set
-            assert run_cli.main([fabric_with(0.1), "--quiet"]) == 0
+            assert main([fabric_with(0.1), "--quiet"]) == 0
     assert 0.1 in seen
-    assert run_cli.main([fabric_with(0.2), "--quiet", "--resume"]) == 0
-    assert json.loads((out / "fit.json").read_text()) == new
+    assert main([fabric_with(0.2), "--quiet", "--resume"]) == 0
+    assert json.loads((out / result).read_text()) == new
