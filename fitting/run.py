@@ -122,6 +122,10 @@ def _main(argv=None) -> int:
 
 
 def main(argv=None) -> int:
+    from fitting.drape.run import is_drape_config, main as drape_main
+
+    if is_drape_config(argv):                  # a drape capture (top-level drape:): fitting/drape
+        return cli_errors(drape_main, argv)
     return cli_errors(_main, argv)
 
 
