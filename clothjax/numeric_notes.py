@@ -23,7 +23,7 @@ _WORDS = {
     "divide by zero": "a division by zero, giving infinity",
     "underflow": "underflow (a value below the smallest float, taken as zero)",
     "Mean of empty slice": "the mean of no values, giving NaN",
-    "Degrees of freedom <= 0": "a variance with no degrees of freedom left, giving NaN or infinity",
+    "Degrees of freedom <= 0 for slice": "a variance with no degrees of freedom left, giving NaN or infinity",
 }
 
 

@@ -79,3 +79,4 @@ def test_rollout_estimate_refuses_what_cannot_fit():
         check_fits(big, where="cloth.patches", available=8e9)
     assert "4,004,001 vertices" in big.describe()
     json.dumps(atomic.strict_json({"gb": big.bytes / 1e9}), allow_nan=False)
+

@@ -16,6 +16,8 @@ import warnings
 import numpy as np
 from scipy.stats import norm
 
+from clothjax.numeric_notes import numeric_notes
+
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", FutureWarning)
     import arviz as az
@@ -40,13 +42,19 @@ def arviz_diagnostics(draws: np.ndarray, names) -> dict:
 
 def summary(values: np.ndarray, names) -> dict:
     """Per constant: mean, sd, q05, q50, q95 (natural units) and sd of log c; ``values``
-    (M, p) natural values."""
+    (M, p) natural values. numpy's warnings (a single draw has no sd) become the constant's
+    ``notes``, in words, instead of a raw ``RuntimeWarning``."""
     out = {}
     for i, n in enumerate(names):
         v = values[:, i]
-        q = np.quantile(v, [0.05, 0.5, 0.95])
-        out[n] = {"mean": float(v.mean()), "sd": float(v.std(ddof=1)), "q05": float(q[0]), "q50": float(q[1]),
-                  "q95": float(q[2]), "sd_log": float(np.log(np.clip(v, 1e-300, None)).std(ddof=1))}
+        notes: list[str] = []
+        with numeric_notes(f"{n} over {len(v)} draw(s)", notes):
+            q = np.quantile(v, [0.05, 0.5, 0.95]) if len(v) else np.full(3, np.nan)
+            out[n] = {"mean": float(v.mean()), "sd": float(v.std(ddof=1)), "q05": float(q[0]),
+                      "q50": float(q[1]), "q95": float(q[2]),
+                      "sd_log": float(np.log(np.clip(v, 1e-300, None)).std(ddof=1))}
+        if notes:
+            out[n]["notes"] = notes
     return out
 
 

@@ -162,6 +162,7 @@ def markdown(doc: dict, written: list[str]) -> str:
             lines.append(f"| {n} | {_g(q['mean'])} | {_g(q['sd'])} | {_g(q['q05'])} | {_g(q['q50'])} | "
                          f"{_g(q['q95'])} | {lq} | {ratio} |")
         lines.append("")
+        lines += [f"* note: {t}" for q in s["summary"].values() for t in q.get("notes", [])]
         lines.append("| coordinate | " + ("τ (run 1) | " if sampler == "emcee" else "") + "bulk ESS | tail ESS | R̂ |")
         lines.append("|---|" + ("---|" if sampler == "emcee" else "") + "---|---|---|")
         for c in doc["coordinates"]:

@@ -189,6 +189,17 @@ def test_damaged_sample_store_blocks_only_resume(tmp_path):
     assert res.chain.shape == (20, 8, 2)
 
 
+def test_a_posterior_summary_of_one_draw_says_why_it_has_no_sd():
+    from fitting.posterior.diagnostics import summary
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)          # nothing raw reaches the terminal
+        out = summary(np.array([[1.0, 2.0]]), ["k_bend", "k_drag"])
+    assert np.isnan(out["k_bend"]["sd"]) and out["k_bend"]["q50"] == 1.0
+    assert out["k_bend"]["notes"][0] == ("k_bend over 1 draw(s): a variance with no degrees of freedom left, "
+                                         "giving NaN or infinity")
+
+
 STEPS = 6
 
 
