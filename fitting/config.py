@@ -307,15 +307,25 @@ class FitSection(_Frozen):
 
 
 class NutsConfig(_Frozen):
-    """``posterior.nuts``: blackjax's NUTS, ``chains`` independent chains of ``warmup`` adapted
-    steps (Stan's windows: step size and a dense mass matrix) and ``samples`` kept ones, each
-    trajectory at most 2^``max_depth`` leapfrog steps, step size adapted to ``target_accept``."""
+    """``posterior.nuts``: blackjax's NUTS (:mod:`fitting.posterior.nuts`). ``chains`` chains
+    started at the fit with the Laplace covariance as a dense inverse mass matrix; ``warmup``
+    transitions adapt the step size (dual averaging, from ``initial_step``, towards
+    ``target_accept``) and, with ``adapt_metric``, the metric in Stan's windows; then blocks
+    of ``check_every`` transitions (each checkpointed) until R̂ ≤ ``max_rhat`` and the minimum
+    bulk ESS ≥ ``min_ess``, or ``max_samples`` draws per chain. Each trajectory has at most
+    2^``max_depth`` leapfrog steps; ``gradient`` is reverse or forward mode through the rollout."""
 
-    chains: PositiveInt = 2
-    warmup: PositiveInt = 200
-    samples: PositiveInt = 300
-    max_depth: Annotated[int, Field(ge=1, le=12)] = 6
+    chains: PositiveInt = 4
+    warmup: PositiveInt = 150
+    adapt_metric: bool = False
+    max_samples: PositiveInt = 2000
+    check_every: PositiveInt = 25
+    min_ess: PositiveFloat = 400.0
+    max_rhat: float = Field(default=1.01, gt=1.0)
+    max_depth: Annotated[int, Field(ge=1, le=12)] = 8
     target_accept: float = Field(default=0.8, gt=0, lt=1)
+    initial_step: PositiveFloat = 0.5
+    gradient: Literal["reverse", "forward"] = "reverse"
 
 
 class PosteriorConfig(_Frozen):

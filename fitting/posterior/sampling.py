@@ -151,9 +151,41 @@ def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConf
     if post.sampler in ("nuts", "both"):
         from fitting.posterior.nuts import run_nuts
 
-        out["nuts"] = run_nuts(density, problem, z_mean, z_cov, post.nuts, seed=post.seed, path=path,
+        out["nuts"] = run_nuts(density, problem, z_mean, z_cov, post.nuts, seed=post.seed,
+                               init_scale=post.init_scale, path=path, fingerprint=fingerprint, resume=resume,
                                progress=progress)
     return out
+
+
+def nuts_doc(nuts, names) -> dict:
+    """The ``posterior.json`` numbers of a :class:`~fitting.posterior.nuts.NutsResult` over the
+    coordinates ``names``: after warm-up, acceptance, gradient evaluations (leapfrog steps) and
+    tree depth per transition, divergences (count and fraction), arviz's ESS and R̂ per
+    coordinate, the stopping rule's outcome, and ESS per second of warm-up plus sampling."""
+    from fitting.posterior.diagnostics import arviz_diagnostics
+
+    d = arviz_diagnostics(nuts.draws, names)
+    ess = {n: d[n]["ess_bulk"] for n in names}
+    n_after = int(nuts.draws.shape[0] * nuts.draws.shape[1])
+    div = int(nuts.after_warmup("divergent").sum())
+    depth = nuts.after_warmup("depth")
+    secs = nuts.warmup_seconds + nuts.seconds
+    return {"chains": int(nuts.draws.shape[0]), "samples": int(nuts.draws.shape[1]), "warmup": int(nuts.warmup),
+            "acceptance": float(nuts.after_warmup("acceptance").mean()),
+            "gradient_evaluations_per_transition": float(nuts.after_warmup("steps").mean()),
+            "gradient_evaluations_per_transition_warmup": float(nuts.steps[:, :nuts.warmup].mean())
+            if nuts.warmup else None,
+            "tree_depth_mean": float(depth.mean()), "tree_depth_max": int(depth.max()),
+            "at_max_depth_fraction": float(np.mean(depth >= nuts.max_depth)),
+            "divergent": div, "divergent_fraction": div / n_after if n_after else None,
+            "divergent_warmup": int(nuts.divergent[:, :nuts.warmup].sum()),
+            "step_size": nuts.final_step.tolist(), "arviz": d, "ess_bulk": ess,
+            "min_ess_bulk": float(min(ess.values())),
+            "min_ess_tail": float(min(d[n]["ess_tail"] for n in names)),
+            "rhat": {n: d[n]["rhat"] for n in names}, "converged": bool(nuts.converged), "reason": nuts.reason,
+            "history": nuts.history, "warmup_seconds": nuts.warmup_seconds, "sampling_seconds": nuts.seconds,
+            "seconds": secs, "compile_seconds": nuts.compile_seconds,
+            "ess_per_second": float(min(ess.values()) / secs) if secs > 0 else None}
 
 
 def analyse(results: dict, density, free, theta_hat, cov_theta) -> dict:
@@ -201,19 +233,10 @@ def analyse(results: dict, density, free, theta_hat, cov_theta) -> dict:
                                                       free.log)}
     nuts = results["nuts"]
     if nuts is not None:
-        d = arviz_diagnostics(nuts.draws, names)
-        ess = {n: d[n]["ess_bulk"] for n in names}
+        doc["nuts"] = nuts_doc(nuts, names)
         vals = values(nuts.samples())
-        doc["nuts"] = {"chains": int(nuts.draws.shape[0]), "samples": int(nuts.draws.shape[1]),
-                       "acceptance": float(nuts.acceptance.mean()),
-                       "gradient_evaluations_per_transition": float(nuts.steps.mean()),
-                       "divergent": int(nuts.divergent.sum()), "step_size": nuts.step_size.tolist(),
-                       "arviz": d, "ess_bulk": ess, "min_ess_bulk": float(min(ess.values())),
-                       "seconds": nuts.seconds, "compile_seconds": nuts.compile_seconds,
-                       "ess_per_second": float(min(ess.values()) / nuts.seconds) if nuts.seconds > 0 else None,
-                       "rhat": {n: d[n]["rhat"] for n in names},
-                       "summary": summary(vals, all_names),
-                       "laplace": laplace_comparison(vals[:, :p], free.names, theta_hat, sd_theta, free.log)}
+        doc["nuts"]["summary"] = summary(vals, all_names)
+        doc["nuts"]["laplace"] = laplace_comparison(vals[:, :p], free.names, theta_hat, sd_theta, free.log)
     doc["laplace"] = {"theta_hat": list(map(float, theta_hat)), "sd_theta": sd_theta.tolist(),
                       "covariance_theta": np.asarray(cov_theta).tolist()}
     return doc

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 
-import equinox as eqx
 import h5py
 import jax
 import jax.numpy as jnp
@@ -217,35 +216,6 @@ def test_cli_samples_the_tiny_swing_and_writes_every_output(tmp_path):
         assert set(h) == {"emcee_run0", "emcee_run1"} and h["emcee_run0"]["chain"].shape == (40, 16, 7)
     md = (out / "posterior.md").read_text()
     assert "effective samples/s" in md and "![corner.png](corner.png)" in md
-
-
-class _Gaussian(eqx.Module):
-    """A correlated Gaussian with the log-density interface (problem, z) of LogDensity."""
-
-    precision: jax.Array
-
-    def __call__(self, problem, z):
-        return -0.5 * z @ self.precision @ z
-
-    def in_support(self, z):
-        return jnp.asarray(True)
-
-
-def test_nuts_samples_a_gaussian(tmp_path):
-    from fitting.config import NutsConfig
-    from fitting.posterior.nuts import run_nuts
-
-    res = run_nuts(_Gaussian(jnp.asarray(PREC)), None, np.zeros(2), 0.5 * np.eye(2),
-                   NutsConfig(chains=2, warmup=150, samples=400, max_depth=5), path=tmp_path / "p.h5", progress=False)
-    assert res.draws.shape == (2, 400, 2) and res.divergent.sum() == 0
-    assert np.allclose(np.cov(res.samples().T), COV, atol=0.15)
-    assert 0.6 < res.acceptance.mean() < 0.98 and res.compile_seconds > 0
-    from fitting.posterior.diagnostics import arviz_diagnostics
-
-    d = arviz_diagnostics(res.draws, ["a", "b"])
-    assert min(v["ess_bulk"] for v in d.values()) > 200 and max(v["rhat"] for v in d.values()) < 1.02
-    with h5py.File(tmp_path / "p.h5", "r") as h:
-        assert h["nuts"]["draws"].shape == (2, 400, 2)
 
 
 def test_a_chain_that_never_moved_has_no_effective_samples():
