@@ -110,6 +110,10 @@ def check_output_folder(out) -> Path:
     out = _resolve(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"output folder {out}: is a file; expected a folder or a path that does not exist")
+    cwd = Path.cwd().resolve()
+    if out.resolve() == cwd or out.resolve() in cwd.parents:
+        raise OutputError(f"output folder {out}: holds the current folder {cwd}, and a run replaces its output "
+                          f"folder as a whole; expected a folder of its own (such as {out / 'results'})")
     _mkdir(out.parent, out)
     _test_write(out.parent, out)
     if out.is_dir():

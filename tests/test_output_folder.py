@@ -89,3 +89,12 @@ def test_recover_finishes_or_undoes_a_half_done_swap(tmp_path):
     os.rename(tmp_path / "elsewhere", rs.ready)
     of.recover(out, OWNED)
     assert (out / "result.txt").read_text() == "three" and not list(tmp_path.glob(".out.old-*"))
+
+
+def test_the_current_folder_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(OutputError, match="holds the current folder"):
+        of.check_output_folder(".")
+    with pytest.raises(OutputError, match="holds the current folder"):
+        of.check_output_folder(tmp_path.parent)
+    of.check_output_folder("results")
