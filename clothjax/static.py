@@ -189,13 +189,32 @@ def _factor(K):
 
 
 def _lowest_mode(K):
-    """The smallest eigenvalue of symmetric ``K`` and its eigenvector (shift-invert Lanczos about
-    the most negative Gershgorin bound); ``(nan, None)`` where ARPACK fails."""
+    """The smallest of the three eigenvalues of symmetric ``K`` nearest zero, and its eigenvector
+    (shift-invert Lanczos about a small negative shift, so a singular K still factorises);
+    ``(nan, None)`` where ARPACK fails. A negative eigenvalue far from zero would be missed, but
+    the unstable modes of a converged drape are its soft fold modes, near zero."""
     try:
-        w, V = spla.eigsh(K, k=1, which="SA", tol=1e-10, maxiter=20 * K.shape[0])
-        return float(w[0]), V[:, 0]
+        sigma = -1e-9 * abs(K.diagonal()).max()
+        w, V = spla.eigsh(K, k=min(3, K.shape[0] - 1), sigma=sigma, which="LM", tol=1e-8)
+        j = int(np.argmin(w))
+        return float(w[j]), V[:, j]
     except Exception:  # ARPACK may fail to converge
         return float("nan"), None
+
+
+def _line_search(evaluate, x, e, g, d, fd, fmax):
+    """Backtracking from a full step: Armijo on Π; near the solution Π's change is at roundoff, so
+    a step that reduces the largest force is accepted as well. ``(step, accepted)``."""
+    step = 1.0
+    for _ in range(40):
+        xt = x.copy()
+        xt.reshape(-1)[fd] += step * d
+        et, gt = evaluate(xt)
+        if np.isfinite(et) and (et <= e + 1e-4 * step * (g @ d)
+                                or (et <= e + 1e-14 * abs(e) and np.abs(gt).max() < fmax)):
+            return step, True
+        step *= 0.5
+    return step, False
 
 
 def solve_static(model, params: ClothParams, x0, *, force_tol: float = 1e-8, max_iter: int = 100,
@@ -295,18 +314,16 @@ def solve_static(model, params: ClothParams, x0, *, force_tol: float = 1e-8, max
         dmax = np.abs(d).max()
         if dmax > max_step:
             d *= max_step / dmax
-        step, accepted = 1.0, False
-        for _ in range(40):
+        step, accepted = _line_search(evaluate, x, e, g, d, fd, history[-1])
+        if not accepted:  # a direction spoilt by roundoff: the Jacobi-scaled gradient descends
+            d = -g / (np.abs(K.diagonal()) + 1e-300)
+            d *= min(1.0, max_step / np.abs(d).max())
+            step, accepted = _line_search(evaluate, x, e, g, d, fd, history[-1])
+            mu = max(4.0 * mu, 1e-6)
+        if accepted:
             xt = x.copy()
             xt.reshape(-1)[fd] += step * d
             et, gt = evaluate(xt)
-            # Armijo on Π; near the solution Π's change is at roundoff, so a step that reduces
-            # the largest force is accepted as well.
-            if np.isfinite(et) and (et <= e + 1e-4 * step * (g @ d)
-                                    or (et <= e + 1e-14 * abs(e) and np.abs(gt).max() < history[-1])):
-                accepted = True
-                break
-            step *= 0.5
         if not accepted:
             reason = "line_search_failed"
             break

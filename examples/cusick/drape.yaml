@@ -21,5 +21,4 @@ drape:
     sigma_geometry: 0.008                # m: the drops' own spread (dataset README)
     sigma_silhouette: 1.5                # px
     max_iterations: 6
-    per_specimen: true                   # each specimen alone too: the spread across specimens
   output: results/cusick/fabric-1

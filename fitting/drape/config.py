@@ -54,7 +54,6 @@ class FitConfig(_Strict):
     sigma_silhouette: float = Field(1.5, gt=0, description="px per profile bin")
     profile_bins: int = Field(360, ge=16)
     max_iterations: int = Field(12, ge=1)
-    per_specimen: bool = Field(True, description="also fit each specimen alone (the spread across specimens)")
 
     @field_validator("start", "prior_sd_log10")
     @classmethod

@@ -160,7 +160,11 @@ def _evaluate(drops, theta, cfg: DrapeConfig, camera, mode, names, log=None):
         jac_all.append(np.concatenate([J, jpsi], axis=1))
     r = np.concatenate(rows)
     J = np.concatenate(jac_all)
+    _row_counts[:] = [len(x) for x in rows]
     return r, J
+
+
+_row_counts: list[int] = []   # residual rows per drop of the last evaluation
 
 
 def cfg_max_newton(drop) -> int:
@@ -168,8 +172,9 @@ def cfg_max_newton(drop) -> int:
     return 250 if not drop.status else 120
 
 
-def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=print) -> dict:
-    """Levenberg–Marquardt on θ (free constants) and, for ``mode="silhouette"``, each drop's ψ.
+def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=print, theta0: dict | None = None) -> dict:
+    """Levenberg–Marquardt on θ (free constants) and, for ``mode="silhouette"``, each drop's ψ,
+    from ``theta0`` (ln(k/ρ) by name; default the configuration's start).
 
     Returns the fit's record: constants (k/ρ and k at ρ, with 95 % intervals and a verdict),
     per-drop figures and solver status, iterations and timing."""
@@ -177,7 +182,7 @@ def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=prin
     names = list(cfg.fit.free)
     start = {k: math.log(cfg.fit.start[k] / cfg.density) for k in CONSTANTS}
     prior_sd = {k: cfg.fit.prior_sd_log10[k] * math.log(10) for k in CONSTANTS}
-    theta = dict(start)
+    theta = dict(start if theta0 is None else theta0)
     if mode == "silhouette":
         drops = [d for d in drops if d.profile is not None]
     else:
@@ -227,7 +232,7 @@ def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=prin
         history.append(cost)
         log(f"  {mode} iteration {it + 1}: cost {cost:.6g}, "
             + ", ".join(f"{k}/rho={math.exp(theta[k]):.4g}" for k in names))
-        if not accepted or abs(history[-2] - cost) < 1e-6 * max(cost, 1e-300):
+        if not accepted or abs(history[-2] - cost) < 1e-4 * max(cost, 1e-300):
             break
     # Laplace covariance over every constant (held ones conditioned on the rest) and the ψ's.
     n, p = len(r) - len(CONSTANTS), len(cols)
@@ -245,11 +250,23 @@ def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=prin
             sd_log10=sd / math.log(10), prior_sd_log10=cfg.fit.prior_sd_log10[k],
             determined=bool(sd / math.log(10) < 0.1 * cfg.fit.prior_sd_log10[k]))
     per_drop = [drop_figures(d, camera, mode) for d in drops]
+    # Each specimen alone, linearised: one Gauss–Newton step from the joint θ on that specimen's
+    # residuals (and the prior), the free constants only.
+    by_specimen, row = {}, 0
+    for d, nr in zip(drops, _row_counts):
+        by_specimen.setdefault(d.specimen, []).append((row, row + nr))
+        row += nr
+    specimen_fits = {}
+    for s, spans in by_specimen.items():
+        idx = np.concatenate([np.arange(a, b) for a, b in spans] + [np.arange(n, n + len(CONSTANTS))])
+        Js, rs = J[idx][:, cols], r[idx]
+        step = -np.linalg.lstsq(Js, rs, rcond=None)[0]
+        specimen_fits[s] = {k: math.exp(theta[k] + float(step[j])) for j, k in enumerate(names)}
     return dict(mode=mode, drops=[d.name for d in drops], constants=constants, density=cfg.density,
                 cost_history=history, residual_scale=math.sqrt(s2) * (
                     cfg.fit.sigma_geometry if mode == "geometry" else cfg.fit.sigma_silhouette),
                 residual_scale_units="m" if mode == "geometry" else "px",
-                per_drop=per_drop, seconds=time.time() - t0)
+                per_drop=per_drop, per_specimen=specimen_fits, seconds=time.time() - t0)
 
 
 def drop_figures(d: Drop, camera: Camera, mode: str) -> dict:

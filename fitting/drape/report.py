@@ -10,9 +10,9 @@ import numpy as np
 from clothjax.atomic import write_figure, write_json, write_text
 
 
-def spread(per_specimen: list[dict], name: str) -> dict:
-    """Mean and sd across specimen fits of k/ρ for constant ``name``."""
-    vals = [f["constants"][name]["per_density"] for f in per_specimen]
+def spread(per_specimen: dict, name: str) -> dict:
+    """Mean and sd across specimens of k/ρ for constant ``name`` (``{specimen: {name: k/ρ}}``)."""
+    vals = [v[name] for v in per_specimen.values()]
     return dict(mean=float(np.mean(vals)), sd=float(np.std(vals, ddof=1)) if len(vals) > 1 else float("nan"),
                 values=vals)
 
@@ -87,7 +87,9 @@ def write_report(out: Path, doc: dict) -> None:
               f"iterations, {fit['seconds']:.0f} s.", ""]
         L += _constants_table(fit) + [""] + _drops_table(fit) + [""]
     if doc.get("per_specimen"):
-        L += ["## Spread across specimens (each specimen fitted alone, geometry)", "",
+        L += ["## Spread across specimens", "",
+              "Each specimen alone, linearised: one Gauss–Newton step from the joint geometry fit on that",
+              "specimen's residuals and the prior.", "",
               "| constant | mean k/ρ | sd | per specimen |", "|---|---|---|---|"]
         for k, s in doc["spread"].items():
             L.append(f"| {k} | {s['mean']:.4g} | {s['sd']:.3g} | " + ", ".join(f"{v:.4g}" for v in s["values"]) + " |")

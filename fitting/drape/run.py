@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     from clothjax.runtime import setup_jax
 
     setup_jax()
-    import copy
+    import math
 
     from .config import load_drape_config
     from .fit import fit
@@ -81,26 +81,22 @@ def main(argv=None) -> int:
     drops, camera = load_drops(cfg, root)
     if args.dry_run:
         return 0
-    fits, per_spec = [], []
+    fits = []
     specimens = sorted({d.specimen for d in drops})
+    theta0 = None
     for mode in cfg.fit.modes:
         if any((d.x_meas is not None) if mode == "geometry" else (d.profile is not None) for d in drops):
             print(f"{mode} fit over {len(drops)} drops")
-            fits.append(fit(drops, cfg, camera, mode))
-        if mode == "geometry" and cfg.fit.per_specimen and len(specimens) > 1:
-            joint = {d.name: d.x.copy() for d in drops}
-            for s in specimens:
-                sub = [copy.copy(d) for d in drops if d.specimen == s and d.x_meas is not None]
-                if sub:
-                    print(f"specimen {s}: geometry fit over {len(sub)} drops")
-                    per_spec.append(fit(sub, cfg, camera, "geometry"))
-            for d in drops:                       # the next fit starts from the joint equilibria
-                d.x = joint[d.name]
+            fits.append(fit(drops, cfg, camera, mode, theta0=theta0))
+            # a later fit starts from this one's constants and equilibria
+            theta0 = {k: math.log(c["per_density"]) for k, c in fits[-1]["constants"].items()}
     if not fits:
         raise InputError("drape: no fit has data (geometry needs meshes, silhouette needs silhouettes)")
+    per_spec = fits[0]["per_specimen"] if len(specimens) > 1 else {}
     doc = dict(name=cfg.name, density=cfg.density, disc_radius=cfg.disc_radius, n_drops=len(drops),
                n_specimens=len(specimens), fits=fits, per_specimen=per_spec,
                spread={k: spread(per_spec, k) for k in cfg.fit.free} if per_spec else {})
+
     doc["figure"] = "profiles.png" if profile_figure(out / "profiles.png", drops, camera) else None
     write_report(out, doc)
     for f in fits:
