@@ -15,6 +15,7 @@ from .model import ClothModel, Control, State, initial_state, make_control, make
 from .params import TABLE_3_1, ClothParams
 from .results import NEWTON_FAILED, NONFINITE, SOLVE_FAILED, SUCCESS, SimulationError
 from .simulate import Rollout, simulate
+from .static import StaticResult, equilibrium_jacobian, solve_static, static_energy, static_forces  # noqa: F401
 from .step import SolverConfig, StepStats, step
 
 __all__ = [
