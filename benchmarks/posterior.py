@@ -1,32 +1,38 @@
-"""Benchmark: a posterior over the seven constants on a 12 × 12 proxy, emcee against NUTS.
+"""Benchmark: a posterior over the seven constants, the cost of NUTS's transition and a race
+of samplers on the same posterior.
 
-    python -m benchmarks.posterior [--patches 12] [--walkers 16] [--budget-s 1800]
-                                   [--nuts-warmup 100] [--nuts-samples 100] [--no-nuts]
-                                   [--coords log,linear] [--moves stretch,de] [--devices N]
-                                   [--json out.json]
+    python -m benchmarks.posterior [--patches 12] [--cost] [--samplers stretch,de,nuts]
+                                   [--budget-s 600] [--walkers 16] [--chains 4] [--warmup 150]
+                                   [--adapt-metric] [--gradient reverse] [--devices N] [--json out.json]
 
 The proxy: the swinging cloth of ``examples/swing`` (0.63 × 0.67 m held at its two top
 corners, released 60° from the vertical) on ``--patches``² patches, simulated by backward
 Euler at 1.25 ms, observed through 100 feature points per frame with 1 mm noise over 12
-fitted frames at 20 fps, and fitted by backward Euler at 5 ms (120 steps per rollout). After a
-fit from the truth:
+fitted frames at 20 fps (3,600 residuals), and fitted by backward Euler at 5 ms (120 steps
+per rollout); log-uniform priors over [c/100, 100 c] around the truth, σ fixed at 1 mm, the
+samplers in log coordinates. After a fit from the truth:
 
-Walkers are shared over ``--devices`` host devices (default one per core:
+1. ``--cost``: on one device, the median seconds (of 3, after the compile) of log p alone
+   (one forward rollout) and of log p with its gradient, by reverse mode, by forward mode
+   (seven tangents), and by reverse mode with the other Jacobian (exact or projected) in the solves,
+   with each gradient's relative difference from reverse mode's;
+2. each of ``--samplers`` for ``--budget-s`` wall seconds or to its stopping rule: emcee's
+   stretch move (``stretch``) and differential evolution (``de``), ``--walkers`` walkers, one
+   ensemble (R̂ over its walkers; stopping rule N > 50 τ); NUTS (``nuts``), ``--chains``
+   chains over the host devices, ``--warmup`` transitions of warm-up, then until R̂ ≤ 1.01 and
+   minimum bulk ESS ≥ 400 or the budget (warm-up included). Per sampler: the minimum bulk ESS
+   over the seven constants, R̂, ESS per second (sampling seconds, warm-up and burn-in
+   included, compilation not), divergences (NUTS), and the seconds to ESS 400 extrapolated
+   at the measured rate.
+
+Walkers and chains are shared over ``--devices`` host devices (default one per core:
 :mod:`clothjax.runtime`).
-
-1. the ensemble's one compiled call: half the walkers evaluated as ``jax.lax.map`` (a loop)
-   against ``jax.vmap``, the median seconds of three calls after the compile;
-2. emcee in ``log`` and in ``linear`` coordinates, with each of ``--moves``, each run to the stopping rule (N > 50 τ,
-   τ changed by < 1 %) or until its share of ``--budget-s`` is spent: τ per coordinate, the
-   steps, whether the rule was met, and the wall time to 50 τ (measured, or extrapolated
-   from the seconds per step where the budget ran out);
-3. NUTS (one chain, ``--nuts-warmup`` + ``--nuts-samples``): gradient evaluations per
-   transition and effective samples per second, side by side with emcee's.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -62,103 +68,165 @@ def proxy(folder: Path, patches: int):
     return cfg, prepare(cfg)
 
 
+def _median_time(fn, n: int = 3) -> tuple[float, float]:
+    """(seconds of the first call, median seconds of ``n`` more) of ``fn()``, which blocks."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return first, float(np.median(ts))
+
+
+def cost_table(density, problem, z) -> dict:
+    """Seconds of log p and of its gradient (reverse, forward, reverse with the projected
+    Jacobian) at ``z`` on one device; see the module docstring."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from fitting.posterior.nuts import log_density_fn
+
+    z = jnp.asarray(z)
+    value = eqx.filter_jit(lambda d, p, z: d(p, z))
+    vg = {g: eqx.filter_jit(lambda d, p, z, g=g: jax.value_and_grad(log_density_fn(d, p, g))(z))
+          for g in ("reverse", "forward")}
+    jac = problem.solver.jacobian
+    alt = "exact" if jac == "projected" else "projected"
+    other = dataclasses.replace(problem, solver=dataclasses.replace(problem.solver, jacobian=alt))
+    runs = {f"log p (one forward rollout; {jac} Jacobian)": (value, problem, None),
+            "log p and gradient, reverse mode": (vg["reverse"], problem, "reverse"),
+            "log p and gradient, forward mode (7 tangents)": (vg["forward"], problem, "forward"),
+            f"log p and gradient, reverse mode, {alt} Jacobian": (vg["reverse"], other, alt)}
+    out, ref = {}, None
+    for label, (f, prob, kind) in runs.items():
+        res = {}
+        first, med = _median_time(lambda: jax.block_until_ready(f(density, prob, z)))
+        val = f(density, prob, z)
+        res.update(compile_and_first_s=first, median_s=med)
+        if kind is not None:
+            g = np.asarray(val[1])
+            if kind == "reverse":
+                ref = g
+            res["gradient_rel_diff"] = float(np.linalg.norm(g - ref) / np.linalg.norm(ref)) if ref is not None else None
+            res["log_p"] = float(val[0])
+        else:
+            res["log_p"] = float(val)
+        out[label] = res
+        print(f"{label}: {res}", flush=True)
+    base = out[f"log p (one forward rollout; {jac} Jacobian)"]["median_s"]
+    for r in out.values():
+        r["rollouts"] = r["median_s"] / base
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--patches", type=int, default=12)
+    ap.add_argument("--cost", action="store_true", help="the cost table of log p and its gradient")
+    ap.add_argument("--samplers", default="stretch,de,nuts", help="stretch, de, nuts, comma-separated ('' for none)")
+    ap.add_argument("--budget-s", type=float, default=600.0, help="wall seconds for each sampler at most")
     ap.add_argument("--walkers", type=int, default=16)
-    ap.add_argument("--budget-s", type=float, default=1800.0, help="wall seconds for each emcee run at most")
-    ap.add_argument("--nuts-warmup", type=int, default=100)
-    ap.add_argument("--nuts-samples", type=int, default=100)
+    ap.add_argument("--chains", type=int, default=4)
+    ap.add_argument("--warmup", type=int, default=150)
+    ap.add_argument("--check-every", type=int, default=25)
+    ap.add_argument("--adapt-metric", action="store_true", help="NUTS: Stan's windows for the metric")
+    ap.add_argument("--gradient", default="reverse", choices=("reverse", "forward"))
+    ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--devices", type=int, default=None,
                     help="host devices the walkers are shared over (default: one per core; 1: one device)")
-    ap.add_argument("--coords", default="log,linear", help="emcee's parameterisations to run, comma-separated")
-    ap.add_argument("--moves", default="stretch", help="emcee's proposals to run (stretch, de), comma-separated")
-    ap.add_argument("--no-nuts", action="store_true", help="leave NUTS out")
+    ap.add_argument("--no-fit", action="store_true",
+                    help="no fit: the cost table at the truth (only with --samplers '')")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
+    if a.no_fit and a.samplers:
+        ap.error("--no-fit needs --samplers '' (the samplers start at the fit)")
 
     from clothjax.runtime import setup_jax
 
     setup_jax(split=True, n=a.devices)
+    import jax
 
     from fitting.config import NutsConfig, PosteriorConfig
-    from fitting.optimise import best_run, run_fit
-    from fitting.posterior.sampling import analyse, sample_posterior
-    from fitting.posterior.density import build_density, ensemble_log_prob, laplace_in_coordinates, with_coordinates
-    from fitting.optimise import pinv_or_nan
+    from fitting.optimise import best_run, pinv_or_nan, run_fit
+    from fitting.posterior.density import build_density, ensemble_log_prob, ensemble_mode, laplace_in_coordinates
+    from fitting.posterior.sampling import _inside, analyse, sample_posterior
 
-    out = {"patches": a.patches, "walkers": a.walkers, "budget_s": a.budget_s, "device": jax.default_backend(),
+    out = {"patches": a.patches, "budget_s": a.budget_s, "device": jax.default_backend(),
            "devices": jax.local_device_count()}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
         cfg, (_, scene, free, problem, windows) = proxy(tmp, a.patches)
-        runs = run_fit(problem, free, cfg.fit.optimiser, windows, progress=False)
-        best = best_run(runs)
-        r, J, _ = best.final_eval
-        J = np.asarray(J)
-        theta = np.asarray(best.final.theta)
-        cov = pinv_or_nan(J.T @ J)
+        if a.no_fit:
+            from clothjax.params import TABLE_3_1
+
+            theta = np.log([TABLE_3_1[k] for k in free.names])
+            cov = 0.01 * np.eye(len(theta))
+        else:
+            runs = run_fit(problem, free, cfg.fit.optimiser, windows, progress=False)
+            best = best_run(runs)
+            J = np.asarray(best.final_eval[1])
+            theta = np.asarray(best.final.theta)
+            cov = pinv_or_nan(J.T @ J)
         out["fit_seconds"] = time.perf_counter() - t0
         out["fit"] = dict(zip(free.names, free.values(theta).tolist()))
         out["n_residuals"] = int(problem.n_residuals)
         print(f"fit: {out['fit_seconds']:.0f} s, {out['fit']}", flush=True)
 
-        post = PosteriorConfig(walkers=a.walkers, runs=1, max_steps=10 ** 6)
-        density = build_density(post, free, problem)
+        density = build_density(PosteriorConfig(), free, problem)
         z_mean, z_cov = laplace_in_coordinates(density, theta, cov)
-        zb = z_mean + 0.1 * np.random.default_rng(0).normal(size=(a.walkers // 2, len(z_mean))) @ np.linalg.cholesky(
-            z_cov).T
-        timing = {}
-        for mode in ("map", "vmap"):
-            t0 = time.perf_counter()
-            ensemble_log_prob(density, problem, zb, mode)
-            first = time.perf_counter() - t0
-            ts = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                ensemble_log_prob(density, problem, zb, mode)
-                ts.append(time.perf_counter() - t0)
-            timing[mode] = {"compile_and_first_s": first, "median_s": float(np.median(ts)),
-                            "per_walker_ms": 1e3 * float(np.median(ts)) / len(zb)}
-            print(f"ensemble of {len(zb)} as {mode}: {timing[mode]}", flush=True)
-        out["ensemble"] = timing
-        mode = min(timing, key=lambda m: timing[m]["median_s"])
-        step_s = 2 * timing[mode]["median_s"]
-        out["ensemble_choice"] = mode
+        if a.cost:              # at the fit moved inside the prior's box (as the samplers start)
+            out["cost"] = cost_table(density, problem, _inside(density, z_mean, z_cov)[0])
 
-        runs = [(c, m) for c in a.coords.split(",") for m in a.moves.split(",")]
-        for coords, moves in runs:
-            dens = with_coordinates(density, coords)
-            steps = int(a.budget_s / len(runs) / step_s)
-            pc = PosteriorConfig(walkers=a.walkers, runs=1, max_steps=max(200, steps), parameterisation=coords,
-                                 moves=moves, ensemble=mode, init_scale=0.5)
-            key = f"emcee_{coords}" + ("" if moves == "stretch" else f"_{moves}")
+        for name in [s for s in a.samplers.split(",") if s]:
+            if name == "nuts":
+                nc = NutsConfig(chains=a.chains, warmup=a.warmup, check_every=a.check_every, max_samples=10 ** 6,
+                                adapt_metric=a.adapt_metric, gradient=a.gradient, max_depth=a.max_depth,
+                                max_seconds=a.budget_s)
+                pc = PosteriorConfig(sampler="nuts", nuts=nc)
+            else:
+                mode = ensemble_mode("auto", problem.x0.shape[0])
+                zb = z_mean + 0.1 * np.random.default_rng(0).normal(size=(a.walkers // 2, 7)) @ np.linalg.cholesky(
+                    z_cov).T
+                _, half = _median_time(lambda: ensemble_log_prob(density, problem, zb, mode), n=2)
+                steps = max(100, int(a.budget_s / (2 * half)))
+                pc = PosteriorConfig(walkers=a.walkers, runs=1, max_steps=steps, moves=name, ensemble=mode,
+                                     init_scale=0.5)
             t0 = time.perf_counter()
-            res = sample_posterior(dens, problem, theta, cov, pc, path=tmp / f"{key}.h5", progress=True)
+            res = sample_posterior(density, problem, theta, cov, pc, path=tmp / f"{name}.h5", progress=True)
             wall = time.perf_counter() - t0
-            run = res["emcee"][0]
-            doc = analyse(res, dens, free, theta, cov)["emcee"]
-            per_step = run.seconds / run.iterations
-            out[key] = {"steps": run.iterations, "converged": run.converged, "reason": run.reason,
-                        "tau": dict(zip(dens.coordinate_names, run.tau.tolist())),
-                        "tau_max": float(np.max(run.tau)), "seconds": run.seconds, "wall_s": wall,
-                        "seconds_per_step": per_step,
-                        "seconds_to_50_tau": run.seconds if run.converged else
-                        50 * float(np.max(run.tau)) * per_step,
-                        "min_ess_bulk": doc["min_ess_bulk"], "ess_per_second": doc["ess_per_second"],
-                        "acceptance": doc["runs"][0]["acceptance"]}
-            print(f"{key}: {out[key]}", flush=True)
-
-        if not a.no_nuts:
-            pc = PosteriorConfig(sampler="nuts", nuts=NutsConfig(chains=1, warmup=a.nuts_warmup,
-                                                                 samples=a.nuts_samples))
-            res = sample_posterior(density, problem, theta, cov, pc, path=tmp / "nuts.h5", progress=True)
-            doc = analyse(res, density, free, theta, cov)["nuts"]
-            out["nuts"] = {k: doc[k] for k in ("samples", "acceptance", "gradient_evaluations_per_transition",
-                                               "divergent", "min_ess_bulk", "seconds", "compile_seconds",
-                                               "ess_per_second")}
-            print(f"nuts: {out['nuts']}", flush=True)
+            doc = analyse(res, density, free, theta, cov)
+            d = doc["nuts" if name == "nuts" else "emcee"]
+            row = {"wall_s": wall, "min_ess_bulk": d["min_ess_bulk"], "ess_per_second": d["ess_per_second"],
+                   "seconds": d["seconds"], "max_rhat": max(d["rhat"].values()), "rhat": d["rhat"],
+                   "ess_bulk": d["ess_bulk"]}
+            if name == "nuts":
+                row.update({k: d[k] for k in ("chains", "warmup", "samples", "acceptance", "divergent",
+                                              "divergent_fraction", "divergent_warmup",
+                                              "gradient_evaluations_per_transition",
+                                              "gradient_evaluations_per_transition_warmup", "tree_depth_mean",
+                                              "tree_depth_max", "at_max_depth_fraction", "step_size",
+                                              "warmup_seconds", "sampling_seconds", "compile_seconds",
+                                              "converged", "reason", "min_ess_tail", "history")})
+                n_trans = d["chains"] * (d["warmup"] + d["samples"])
+                # chains share the devices and run one after another on each
+                row["seconds_per_transition_per_chain"] = d["seconds"] * min(jax.local_device_count(),
+                                                                            d["chains"]) / max(n_trans, 1)
+            else:
+                run = res["emcee"][0]
+                row.update(steps=run.iterations, converged=run.converged, reason=run.reason,
+                           tau=run.tau.tolist(), tau_max=float(np.max(run.tau)),
+                           acceptance=d["runs"][0]["acceptance"], seconds_per_step=run.seconds / run.iterations,
+                           seconds_to_50_tau=run.seconds if run.converged else
+                           50 * float(np.max(run.tau)) * run.seconds / run.iterations)
+            rate = row["ess_per_second"]
+            row["seconds_to_ess_400"] = 400.0 / rate if rate else None
+            out[name] = row
+            print(f"{name}: {json.dumps({k: v for k, v in row.items() if k != 'history'})}", flush=True)
     if a.json:
         from clothjax import atomic  # the package is imported after JAX is set up
         atomic.write_json(a.json, out, indent=2)

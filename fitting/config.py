@@ -313,7 +313,8 @@ class NutsConfig(_Frozen):
     ``target_accept``) and, with ``adapt_metric``, the metric in Stan's windows; then blocks
     of ``check_every`` transitions (each checkpointed) until R̂ ≤ ``max_rhat`` and the minimum
     bulk ESS ≥ ``min_ess``, or ``max_samples`` draws per chain. Each trajectory has at most
-    2^``max_depth`` leapfrog steps; ``gradient`` is reverse or forward mode through the rollout."""
+    2^``max_depth`` leapfrog steps; ``gradient`` is reverse or forward mode through the rollout;
+    ``max_seconds`` caps warm-up plus sampling's wall time (checked after warm-up) as ``max_samples`` the draws."""
 
     chains: PositiveInt = 4
     warmup: PositiveInt = 150
@@ -326,6 +327,7 @@ class NutsConfig(_Frozen):
     target_accept: float = Field(default=0.8, gt=0, lt=1)
     initial_step: PositiveFloat = 0.5
     gradient: Literal["reverse", "forward"] = "reverse"
+    max_seconds: PositiveFloat | None = None
 
 
 class PosteriorConfig(_Frozen):

@@ -415,17 +415,23 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
         if T > W:
             ok, diag = stop_rule(recs["position"][:, W:], names, min_ess=cfg.min_ess, max_rhat=cfg.max_rhat)
             if diag:
+                rh = [v["rhat"] for v in diag.values()]
                 history.append([T - W, min(v["ess_bulk"] for v in diag.values()),
-                                max((v["rhat"] for v in diag.values()), key=lambda r: r if math.isfinite(r) else 1e9)])
+                                max(rh) if all(map(math.isfinite, rh)) else float("nan")])
             if ok:
                 converged, done = True, True
                 reason = (f"converged: R̂ ≤ {cfg.max_rhat:g} and minimum bulk ESS ≥ {cfg.min_ess:g} for every "
                           f"coordinate after {T - W} draws per chain")
-            elif T - W >= cfg.max_samples:
-                done = True
+            else:
                 last = (f" (minimum bulk ESS {history[-1][1]:.0f}, maximum R̂ {history[-1][2]:.3f})"
                         if history else "")
-                reason = f"max_samples ({cfg.max_samples}) reached: the stopping rule was not met{last}"
+                if T - W >= cfg.max_samples:
+                    done = True
+                    reason = f"max_samples ({cfg.max_samples}) reached: the stopping rule was not met{last}"
+                elif cfg.max_seconds is not None and warm_s + samp_s >= cfg.max_seconds:
+                    done = True
+                    reason = (f"max_seconds ({cfg.max_seconds:g}) reached after {T - W} draws per chain: the "
+                              f"stopping rule was not met{last}")
         store.append(T - n, new, {"key": keys, "state_position": pos, "da": das, "imm": imms, "step": steps},
                      {"history": json.dumps(history), "warmup_seconds": warm_s, "seconds": samp_s,
                       "compile_seconds": compile_s, "done": done, "converged": converged,

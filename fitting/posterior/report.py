@@ -134,6 +134,9 @@ def markdown(doc: dict, written: list[str]) -> str:
     lines.append(f"Prior {post['prior'].replace('_', '-')} within the bounds; noise scale {post['noise']}; "
                  f"emcee coordinates: {post['parameterisation']}; {doc['n_residuals']} residuals.")
     lines.append("")
+    if "sampler" in doc:
+        lines.append(f"**Sampler: {doc['sampler']['used']}.** {doc['sampler']['why']}")
+        lines.append("")
     for sampler in ("emcee", "nuts"):
         if sampler not in doc:
             continue
@@ -147,10 +150,14 @@ def markdown(doc: dict, written: list[str]) -> str:
                              f"{r['reason']}")
             lines.append(f"* R̂ over {s['rhat_over']}.")
         else:
-            lines.append(f"* {s['chains']} chains × {s['samples']} transitions after warm-up, acceptance "
+            lines.append(f"* {s['chains']} chains × {s['warmup']} warm-up + {s['samples']} transitions, acceptance "
                          f"{s['acceptance']:.2f}, {s['gradient_evaluations_per_transition']:.1f} gradient evaluations "
-                         f"per transition, {s['divergent']} divergent, {s['seconds']:.0f} s "
-                         f"(+ {s['compile_seconds']:.0f} s compiling)")
+                         f"per transition, tree depth {s['tree_depth_mean']:.1f} (max {s['tree_depth_max']}), "
+                         f"{s['divergent']} divergent after warm-up ({100 * (s['divergent_fraction'] or 0):.2g} %; "
+                         f"{s['divergent_warmup']} in warm-up), step size "
+                         f"{' / '.join(f'{v:.3g}' for v in s['step_size'])}; {s['warmup_seconds']:.0f} + "
+                         f"{s['sampling_seconds']:.0f} s (+ {s['compile_seconds']:.0f} s compiling)")
+            lines.append(f"* {s['reason']}")
         lines.append(f"* min bulk ESS {s['min_ess_bulk']:.0f}, **{_g(s['ess_per_second'])} effective samples/s**")
         lines.append("")
         lines.append("| constant | mean | sd | 5 % | 50 % | 95 % | Laplace 5 / 50 / 95 % | sd ratio MCMC/Laplace |")
@@ -188,13 +195,16 @@ def write_outputs(out: Path, doc: dict, results: dict, density, free) -> None:
 
 
 def print_summary(doc: dict, out: Path) -> None:
-    """Print each sampler's stopping-rule outcome, ESS per second and 90 % intervals."""
+    """Print the sampler used and why, each sampler's stopping-rule outcome, ESS per second and
+    90 % intervals."""
+    if "sampler" in doc:
+        print(f"sampler: {doc['sampler']['used']}. {doc['sampler']['why']}")
     for sampler in ("emcee", "nuts"):
         if sampler not in doc:
             continue
         s = doc[sampler]
-        state = "" if sampler == "nuts" else (" (stopping rule met)" if s["converged"] else
-                                              " (WARNING: stopping rule NOT met in every run)")
+        state = (" (stopping rule met)" if s["converged"] else
+                 " (WARNING: stopping rule NOT met" + (")" if sampler == "nuts" else " in every run)"))
         print(f"{sampler}{state}: min bulk ESS {s['min_ess_bulk']:.0f} in {s['seconds']:.0f} s "
               f"({s['ess_per_second']:.3g} /s)")
         for name, q in s["summary"].items():
