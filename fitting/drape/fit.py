@@ -4,7 +4,9 @@ The unknowns are θ = ln(k/ρ) of the free constants (a static drape fixes stiff
 weight only; ρ is the user's), and, for silhouette fits, each drop's rotation ψ about the vertical.
 Each drop's state is its static equilibrium x*(θ) (:func:`clothjax.static.solve_static`, started
 from the measured drape, or from a fold guess built from the silhouette, then from the previous
-equilibrium moved by its first-order prediction). Residuals, stacked over drops:
+equilibrium moved by its first-order prediction; where that one's node count is not the measured
+drape's, or it is further from it than ``sigma_geometry``, solved again from the measured drape and
+the closer of the two kept). Residuals, stacked over drops:
 
 * geometry: (x*_i − x_i^meas)/σ_g at every hanging vertex i (the drape's own (u,v) is the rest
   shape, so a vertex is its (u,v));
@@ -53,6 +55,7 @@ class Drop:
     x: np.ndarray                      # current equilibrium (or start)
     psi: float = 0.0
     status: dict = field(default_factory=dict)
+    nodes_measured: int | None = None  # of the measured mesh's hem, or of the silhouette
 
 
 _MODELS: dict = {}
@@ -85,8 +88,10 @@ def make_drop(name, specimen, uv, faces, cfg: DrapeConfig, camera: Camera, x_mea
     if profile is not None and x_meas is not None:
         phi = jnp.asarray(bin_angles(len(profile)))
         psi = estimate_rotation(np.asarray(simulated_profile(jnp.asarray(x0), hem, camera, phi)), profile)
+    nodes = count_nodes(hem_profile(x_meas, hem)) if x_meas is not None else count_nodes(profile)
     return Drop(name=name, specimen=specimen, model=model, faces=np.asarray(faces), hem=hem, free=free,
-                x_meas=None if x_meas is None else np.asarray(x_meas, float), profile=profile, x=x0, psi=psi)
+                x_meas=None if x_meas is None else np.asarray(x_meas, float), profile=profile, x=x0, psi=psi,
+                nodes_measured=nodes)
 
 
 def guess_from_profile(uv, profile, camera: Camera, disc_radius: float) -> np.ndarray:
@@ -134,7 +139,15 @@ def _evaluate(drops, theta, cfg: DrapeConfig, camera, mode, names, log=None):
     ipsi = 0
     for d in drops:
         t0 = time.time()
+        warm = bool(d.status)
         res = solve_static(d.model, params, d.x, max_iter=cfg_max_newton(d), stability=True)
+        if warm and d.x_meas is not None and (count_nodes(hem_profile(res.x, d.hem)) != d.nodes_measured
+                                              or _rms(res.x, d) > cfg.fit.sigma_geometry):
+            # the warm start has left the measured fold pattern (another node count, or further from
+            # the measurement than the drops' own spread): solve again from the measurement
+            again = solve_static(d.model, params, _held_as_disc(d), max_iter=250, stability=True)
+            if again.converged and _rms(again.x, d) < _rms(res.x, d):
+                res = again
         if log is not None:
             log(f"    {d.name}: Newton {res.reason} in {res.iterations} iterations, "
                 f"|f|max/weight {res.force_residual / res.weight:.2g}, λmin {res.min_eigenvalue:.2g}, "
@@ -165,6 +178,17 @@ def _evaluate(drops, theta, cfg: DrapeConfig, camera, mode, names, log=None):
 
 
 _row_counts: list[int] = []   # residual rows per drop of the last evaluation
+
+
+def _rms(x, d: Drop) -> float:
+    return float(np.sqrt(np.mean(np.sum((x - d.x_meas)[d.free] ** 2, axis=1))))
+
+
+def _held_as_disc(d: Drop) -> np.ndarray:
+    """The measured drape with the held vertices exactly on the disc (the start of a first solve)."""
+    x = d.x_meas.copy()
+    x[~d.free] = d.x[~d.free]
+    return x
 
 
 def cfg_max_newton(drop) -> int:
