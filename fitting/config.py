@@ -314,7 +314,8 @@ class NutsConfig(_Frozen):
     of ``check_every`` transitions (each checkpointed) until R̂ ≤ ``max_rhat`` and the minimum
     bulk ESS ≥ ``min_ess``, or ``max_samples`` draws per chain. Each trajectory has at most
     2^``max_depth`` leapfrog steps; ``gradient`` is reverse or forward mode through the rollout;
-    ``max_seconds`` caps warm-up plus sampling's wall time (checked after warm-up) as ``max_samples`` the draws."""
+    ``max_seconds`` caps warm-up plus sampling's wall time (checked after warm-up) as ``max_samples`` the draws;
+    ``transform: logit`` samples logit coordinates of the prior's box (``none``: z itself)."""
 
     chains: PositiveInt = 4
     warmup: PositiveInt = 150
@@ -328,6 +329,7 @@ class NutsConfig(_Frozen):
     initial_step: PositiveFloat = 0.5
     gradient: Literal["reverse", "forward"] = "reverse"
     max_seconds: PositiveFloat | None = None
+    transform: Literal["logit", "none"] = "logit"
 
 
 class PosteriorConfig(_Frozen):

@@ -19,6 +19,10 @@ run stops (:func:`stop_rule`) when R̂ ≤ ``max_rhat`` and the minimum bulk ESS
 coordinates ≥ ``min_ess`` (arviz, over the chains' draws after warm-up), or at
 ``max_samples`` draws per chain, which is reported as the rule not met.
 
+With ``transform: logit`` NUTS moves in unbounded coordinates u = logit((z − a)/(b − a)) of the
+prior's box [a, b] (:class:`LogitDensity`), as Stan does for bounded parameters, and the
+Laplace covariance is carried into u; the draws are stored and reported in z.
+
 The gradient of log p is reverse mode through the rollout (the simulator's implicit adjoints;
 ``gradient: reverse``) or forward mode with one tangent per coordinate (``forward``: the
 fitter's Jacobian, Jᵀ·∂log p/∂r), whichever is cheaper for the problem's size
@@ -85,6 +89,54 @@ def log_density_fn(density: LogDensity, problem: Problem | None, gradient: str =
 
     g.defvjp(fwd, bwd)
     return g
+
+
+class LogitDensity(eqx.Module):
+    """``density`` in unbounded coordinates u (D,): z = a + (b − a)·σ(u) per coordinate, with
+    [a, b] the prior's box in z (the bounds, in log for log coordinates), and log p(u) =
+    log p(z(u)) + Σ log|dz/du|. The box's walls, where log p jumps to −inf and a trajectory
+    diverges, move to u = ±∞: a constant the data leave against a bound has a smooth tail."""
+
+    density: eqx.Module
+    lo: jax.Array
+    hi: jax.Array
+
+    def z(self, u):
+        w = self.hi - self.lo
+        return jnp.clip(self.lo + w * jax.nn.sigmoid(u), self.lo + 1e-12 * w, self.hi - 1e-12 * w)
+
+    def __call__(self, problem, u):
+        logjac = jnp.sum(jnp.log(self.hi - self.lo) + jax.nn.log_sigmoid(u) + jax.nn.log_sigmoid(-u))
+        return self.density(problem, self.z(u)) + logjac
+
+    def in_support(self, u):
+        return jnp.asarray(True)
+
+
+def prior_box(density) -> tuple[np.ndarray, np.ndarray] | None:
+    """The prior's box [a, b] (D,) in the density's coordinates z, or None for a density
+    without bounds."""
+    if not hasattr(density, "lower"):
+        return None
+    lo, hi = np.asarray(density.lower, float), np.asarray(density.upper, float)
+    if density.log_coords:
+        lo, hi = np.log(lo), np.log(hi)
+    if density.sample_noise:
+        lo = np.append(lo, np.log(float(density.noise_lower)))
+        hi = np.append(hi, np.log(float(density.noise_upper)))
+    return lo, hi
+
+
+def to_unbounded(z: np.ndarray, box) -> np.ndarray:
+    """u = logit((z − a)/(b − a)) for z (..., D) strictly inside the box."""
+    lo, hi = box
+    f = np.clip((z - lo) / (hi - lo), 1e-12, 1 - 1e-12)
+    return np.log(f) - np.log1p(-f)
+
+
+def from_unbounded(u: np.ndarray, box) -> np.ndarray:
+    lo, hi = box
+    return lo + (hi - lo) / (1.0 + np.exp(-u))
 
 
 def da_init(step: jax.Array) -> jax.Array:
@@ -322,7 +374,18 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
     names = [f"z{i}" for i in range(len(z_mean))] if not hasattr(density, "coordinate_names") else list(
         density.coordinate_names)
     C, D = cfg.chains, len(z_mean)
-    laplace = np.asarray(z_cov, float)
+    laplace_z = np.asarray(z_cov, float)
+    box = prior_box(density) if cfg.transform == "logit" else None
+    if box is not None:
+        # the Laplace approximation carried into u by the linearised map du/dz = w/((z − a)(b − z))
+        zc = np.clip(np.asarray(z_mean, float), box[0] + 1e-6 * (box[1] - box[0]), box[1] - 1e-6 * (box[1] - box[0]))
+        g = (box[1] - box[0]) / ((zc - box[0]) * (box[1] - zc))
+        laplace = laplace_z * np.outer(g, g)
+        sampled = LogitDensity(density, jnp.asarray(box[0]), jnp.asarray(box[1]))
+        to_u, to_z = (lambda z: to_unbounded(z, box)), (lambda u: from_unbounded(u, box))
+    else:
+        laplace, sampled = laplace_z, density
+        to_u = to_z = (lambda x: x)
     tmp = None
     if path is None:
         tmp = tempfile.TemporaryDirectory()
@@ -347,7 +410,7 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
         converged, reason = bool(a["converged"]), str(a["reason"])
     else:
         rng = np.random.default_rng([seed, 1])
-        pos = _starts(density, np.asarray(z_mean, float), laplace, C, init_scale, rng)
+        pos = to_u(_starts(density, np.asarray(z_mean, float), laplace_z, C, init_scale, rng))
         keys = np.asarray(jax.random.split(jax.random.PRNGKey(seed), C))
         step0 = cfg.initial_step
         das = np.stack([np.asarray(da_init(jnp.asarray(step0))) for _ in range(C)])
@@ -385,7 +448,7 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
         else:
             n = min(block, W + cfg.max_samples - T)
             adapt = False
-        call = (density, problem, jnp.asarray(keys), jnp.asarray(pos), jnp.asarray(das), jnp.asarray(imms),
+        call = (sampled, problem, jnp.asarray(keys), jnp.asarray(pos), jnp.asarray(das), jnp.asarray(imms),
                 jnp.asarray(steps), jnp.asarray(n), jnp.asarray(adapt), jnp.asarray(cfg.target_accept, float))
         if compiled is None:
             t0 = time.perf_counter()
@@ -396,6 +459,7 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
         keys, pos, das, lp0, out = compiled(*call, *args_static)
         keys, pos, das, lp0 = (np.asarray(x) for x in (keys, pos, das, lp0))
         new = {k: np.asarray(v)[:, :n] for k, v in zip(_RECORDS, out)}
+        new["position"] = to_z(new["position"])           # the records are in the density's coordinates
         dt = time.perf_counter() - t0
         if T == 0 and not np.all(np.isfinite(lp0)):
             raise RuntimeError("posterior.nuts: log p is not finite at a chain's start (the rollout fails near the "
@@ -408,7 +472,7 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
             samp_s += dt
         for (a, b, kind) in windows:
             if T == b and kind == "metric":
-                imms = np.stack([shrunk_metric(recs["position"][c, a:b], laplace) for c in range(C)])
+                imms = np.stack([shrunk_metric(to_u(recs["position"][c, a:b]), laplace) for c in range(C)])
                 das = np.stack([np.asarray(da_init(jnp.asarray(math.exp(das[c, 0])))) for c in range(C)])
         if T == W:
             steps = np.exp(das[:, 1])

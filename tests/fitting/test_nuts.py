@@ -121,3 +121,37 @@ def test_forward_mode_gradient_is_the_reverse_one():
     np.testing.assert_allclose(fwd[0], rev[0], rtol=1e-14)
     np.testing.assert_allclose(fwd[1], rev[1], rtol=1e-12)
     np.testing.assert_allclose(rev[1], -PREC @ np.asarray(z), rtol=1e-12)
+
+
+class _Truncated(eqx.Module):
+    """N(0, 0.1²) in z (log coordinates) truncated to the box z ∈ [0, 1] (the mode on a wall)."""
+
+    lower: jax.Array
+    upper: jax.Array
+    log_coords: bool = eqx.field(static=True, default=True)
+    sample_noise: bool = eqx.field(static=True, default=False)
+
+    def in_support(self, z):
+        c = jnp.exp(z)
+        return jnp.all((c >= self.lower) & (c <= self.upper))
+
+    def __call__(self, problem, z):
+        return jnp.where(self.in_support(z), -0.5 * jnp.sum(z * z) / 0.01, -jnp.inf)
+
+
+def test_logit_coordinates_take_the_wall_away():
+    from scipy.stats import halfnorm
+
+    dens = _Truncated(lower=jnp.ones(2), upper=jnp.full(2, np.e))
+    cfg = _cfg(chains=2, warmup=100, max_samples=300, min_ess=1e6)
+    box = np.zeros(2), np.ones(2)
+    res = run_nuts(dens, None, np.full(2, 0.05), 0.01 * np.eye(2), cfg, progress=False)
+    assert res.after_warmup("divergent").sum() == 0
+    z = res.samples()
+    assert np.all((z > 0) & (z < 1))                      # stored in z, inside the box
+    assert abs(np.mean(z) - halfnorm.mean(scale=0.1)) < 0.02 and abs(np.std(z) - halfnorm.std(scale=0.1)) < 0.02
+    wall = run_nuts(dens, None, np.full(2, 0.05), 0.01 * np.eye(2), _cfg(chains=2, warmup=100, max_samples=300,
+                    min_ess=1e6, transform="none"), progress=False)
+    assert wall.after_warmup("divergent").sum() > 10      # in z the trajectories hit the wall
+    from fitting.posterior.nuts import from_unbounded, to_unbounded
+    np.testing.assert_allclose(from_unbounded(to_unbounded(z[:5], box), box), z[:5], rtol=1e-9)
