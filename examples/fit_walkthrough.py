@@ -90,7 +90,9 @@ cfg = load_config(HERE / "fabric.yaml")
 cfg = cfg.model_copy(update={
     "capture": cfg.capture.model_copy(update={"path": (data / "capture_out").resolve()}),
     "output": (WORK / "fit").resolve(),
-    "cloth": cfg.cloth.model_copy(update={"patches": truth_cfg.cloth.patches})})
+    "cloth": cfg.cloth.model_copy(update={"patches": truth_cfg.cloth.patches}),
+    # features sampled straight from the truth have no scale error to calibrate away
+    "fit": cfg.fit.model_copy(update={"capture_calibration": False})})
 if QUICK:
     cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"cg_tol": 1e-8, "dt": 0.005})})
 capture, scene, free, problem, windows = prepare(cfg)

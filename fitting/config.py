@@ -292,9 +292,22 @@ class OptimiserConfig(_Frozen):
 
 
 class FitSection(_Frozen):
+    """``fit``: the free constants, the loss, the optimiser, and ``intervals``: the covariance
+    the reported intervals come from, ``sandwich`` (frame blocks: errors correlated within a
+    frame; Gauss–Newton's where there are too few frames) or ``gauss_newton`` (independent
+    residuals) (:mod:`fitting.optimise.covariance`); ``capture_calibration``: fit a global
+    scale error and an offset of the capture with the constants (four nuisances, reported with
+    their SEs and profiled out of the constants' intervals), so that the stereo's systematic
+    shrink is not read as stiffness (:meth:`fitting.model.problem.Problem.to_sim_frame`);
+    ``discretisation_check``: report the constants one Gauss–Newton step would move to at dt/2
+    (:mod:`fitting.optimise.discretisation`)."""
+
     parameters: dict[str, ParameterConfig] | None = None
     loss: LossConfig = LossConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
+    intervals: Literal["sandwich", "gauss_newton"] = "sandwich"
+    capture_calibration: bool = False
+    discretisation_check: bool = True
 
     @field_validator("parameters")
     @classmethod

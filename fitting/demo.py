@@ -14,6 +14,7 @@ captured frames are reused when they are already there.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -64,14 +65,24 @@ def _main(argv=None) -> int:
     print_summary(doc, cfg.output_dir)
     truth = read_json(data / "truth.json", what="truth.json", required=("constants", "dt"))
     print(f"\nrecovered (fit at dt = {cfg.simulation.dt} s) against the truth (simulated at dt = {truth['dt']} s):")
-    print(f"  {'constant':10s} {'truth':>10s} {'fitted':>10s} {'± SE':>9s} {'error':>8s}")
+    print(f"  {'constant':10s} {'truth':>10s} {'fitted':>10s} {'± SE':>9s} {'error':>8s}  truth in 95 % interval; verdict")
+    missed = []
     for name, c in doc["constants"].items():
         t = truth["constants"][name]
-        print(f"  {name:10s} {t:10.4g} {c['value']:10.4g} {c['se']:9.2g} {c['value'] / t - 1:+8.1%}")
+        lo, hi = (math.nan if v is None else v for v in c["interval_95"])
+        inside = lo <= t <= hi
+        missed += [] if inside else [name]
+        print(f"  {name:10s} {t:10.4g} {c['value']:10.4g} {c['se']:9.2g} {c['value'] / t - 1:+8.1%}  "
+              f"{'yes' if inside else 'NO '}; {c['verdict']}")
+    undetermined = [n for n, c in doc["constants"].items() if c["verdict"] == "not determined"]
+    print(f"not determined by this capture: {', '.join(undetermined) or 'none'}; "
+          f"truth outside its 95 % interval: {', '.join(missed) or 'none'}")
     print("Damping constants absorb backward Euler's numerical damping at the fit's dt (about k·h each), "
-          "so they need not match a truth simulated at a finer dt. The stiffness constants carry the "
-          "capture's errors: its (u,v) pre-strain the placed initial state by about 0.5 %, against at most "
-          "about 0.7 % of strain from gravity. See fitting/README.md, \"What limits a fit\".")
+          "so they need not match a truth simulated at a finer dt: the column \"change at h/2\" of report.md "
+          "says which constants depend on the timestep more than the data pin them. The capture's scale "
+          "error is fitted with the constants (fit.capture_calibration); what is left of the capture's "
+          "errors (its (u,v) pre-strain the placed initial state) is not in the intervals. See "
+          "fitting/README.md, \"What limits a fit\".")
     return 0
 
 

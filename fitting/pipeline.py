@@ -77,9 +77,14 @@ def fit(cfg: FitConfig, *, prepared: Prepared | None = None, resume: bool = Fals
         r = J = None
         rollout = rollout_at(problem, theta, jnp.asarray(windows[-1]))
     xs = np.asarray(rollout.x)
-    unc = gauss_newton(problem, free, theta, r=r, J=J)
-    residuals = fit_json.residual_table(problem, scene, xs)
+    unc = gauss_newton(problem, free, theta, r=r, J=J, intervals=cfg.fit.intervals)
+    residuals = fit_json.residual_table(problem, scene, xs, theta)
     doc = fit_json.fit_json(cfg, scene, free, runs, best, unc, residuals, bool(int(rollout.result) == 0))
+    if cfg.fit.discretisation_check and free.size:
+        doc["discretisation_check"] = _half_step(cfg, free, theta, unc)
+        for name, c in doc["discretisation_check"]["constants"].items():
+            doc["constants"][name]["change_at_h2"] = c["change_at_h2"]
+            doc["constants"][name]["h_verdict"] = c["verdict"]
     doc["seconds"] = time.time() - t_start
     if write:
         out.mkdir(parents=True, exist_ok=True)
@@ -102,6 +107,21 @@ def matching_fit(cfg: FitConfig, folder) -> dict | None:
     mine = {k: v for k, v in dump_config(cfg).items() if k != "posterior"}
     theirs = {k: v for k, v in doc.get("configuration", {}).items() if k != "posterior"}
     return doc if mine == theirs else None
+
+
+def _half_step(cfg: FitConfig, free, theta, unc: dict) -> dict:
+    """The fit's discretisation check (:func:`fitting.optimise.discretisation.half_step_check`):
+    the same configuration at dt/2 (twice the substeps), one Gauss–Newton step from θ̂."""
+    from fitting.optimise.discretisation import half_step_check
+
+    sim = cfg.simulation
+    half = sim.model_copy(update={"dt": sim.dt / 2,
+                                  "substeps": sim.substeps if sim.substeps == "auto" else 2 * sim.substeps})
+    problem_half = prepare(cfg.model_copy(update={"simulation": half})).problem
+    se_theta = np.sqrt(np.clip(np.diag(np.asarray(unc["cov_theta"])), 0, None))
+    out = half_step_check(problem_half, free, np.asarray(theta), se_theta)
+    out["dt"] = sim.dt / 2
+    return out
 
 
 def _fit_for_posterior(cfg: FitConfig, prepared: Prepared, out: Path, *, progress: bool):

@@ -28,3 +28,6 @@ fit:
   loss:
     features: {weight: 1.0, noise_mm: 2.0}
     robust: {kind: huber, scale_mm: 6.0}
+  # the stereo capture is a little small (its scale error, about -0.15 % here, would otherwise be
+  # read as stiffness): fit a global scale and offset of the capture with the constants
+  capture_calibration: true

@@ -3,8 +3,10 @@
 :class:`FreeParameters` is the one object that converts between θ and the constants' natural
 values, for the optimiser (θ and its box), the covariance (standard errors and intervals in
 natural units), the posterior (its sampled coordinates) and the report. θ holds the free
-``ClothParams`` fields (their logs, by default) and then the ``n_correction`` coefficients (mm)
-of the smooth initial-position correction.
+``ClothParams`` fields (their logs, by default), then the ``n_calibration`` capture-calibration
+nuisances (0 or 4: the capture's scale error in per mille and its offset in mm,
+:meth:`Problem.to_sim_frame <fitting.model.problem.Problem.to_sim_frame>`), then the
+``n_correction`` coefficients (mm) of the smooth initial-position correction.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from fitting.config import ParameterConfig
 class FreeParameters:
     """The free part of θ: constant ``names``, whether each is fitted in ``log``, its
     ``init`` and ``lower``/``upper`` bounds (natural units; ±inf where unbounded), and the
-    number of correction coefficients ``n_correction`` (mm, after the constants)."""
+    numbers of capture-calibration nuisances ``n_calibration`` and of correction coefficients
+    ``n_correction`` (after the constants, in that order)."""
 
     names: tuple[str, ...]
     log: tuple[bool, ...]
@@ -29,27 +32,40 @@ class FreeParameters:
     lower: np.ndarray
     upper: np.ndarray
     n_correction: int = 0
+    n_calibration: int = 0
 
     @classmethod
-    def from_specs(cls, specs: dict[str, ParameterConfig], n_correction: int = 0) -> "FreeParameters":
+    def from_specs(cls, specs: dict[str, ParameterConfig], n_correction: int = 0,
+                   n_calibration: int = 0) -> "FreeParameters":
         free = [(k, s) for k, s in specs.items() if s.fixed is None]
         return cls(names=tuple(k for k, _ in free), log=tuple(s.log for _, s in free),
                    init=np.array([s.init for _, s in free], float),
                    lower=np.array([s.bounds[0] if s.bounds else 0.0 for _, s in free], float),
                    upper=np.array([s.bounds[1] if s.bounds else np.inf for _, s in free], float),
-                   n_correction=n_correction)
+                   n_correction=n_correction, n_calibration=n_calibration)
 
     @property
     def size(self) -> int:
-        return len(self.names) + self.n_correction
+        return len(self.names) + self.n_calibration + self.n_correction
+
+    @property
+    def calibration_slice(self) -> slice:
+        """Where the capture-calibration nuisances sit in θ."""
+        return slice(len(self.names), len(self.names) + self.n_calibration)
+
+    @property
+    def correction_slice(self) -> slice:
+        """Where the initial-position correction coefficients sit in θ."""
+        return slice(len(self.names) + self.n_calibration, self.size)
 
     def _forward(self, values):
         return np.array([np.log(v) if lg else v for v, lg in zip(values, self.log)], float)
 
     def to_theta(self, values: np.ndarray, correction: np.ndarray | None = None) -> np.ndarray:
-        """θ from natural values of the constants (and correction coefficients, mm)."""
+        """θ from natural values of the constants (and correction coefficients, mm); the
+        calibration nuisances at 0 (no scale error, no offset)."""
         c = np.zeros(self.n_correction) if correction is None else np.ravel(correction)
-        return np.concatenate([self._forward(np.asarray(values, float)), c])
+        return np.concatenate([self._forward(np.asarray(values, float)), np.zeros(self.n_calibration), c])
 
     def values(self, theta) -> np.ndarray:
         """The constants' natural values from θ."""
@@ -57,11 +73,11 @@ class FreeParameters:
         return np.array([np.exp(t) if lg else t for t, lg in zip(th, self.log)])
 
     def theta_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Box bounds on θ (±inf where none; correction coefficients are unbounded)."""
+        """Box bounds on θ (±inf where none; nuisances and correction coefficients are unbounded)."""
         with np.errstate(divide="ignore"):
             lo = self._forward(self.lower)
             hi = self._forward(self.upper)
-        pad = np.full(self.n_correction, np.inf)
+        pad = np.full(self.n_calibration + self.n_correction, np.inf)
         return np.concatenate([lo, -pad]), np.concatenate([hi, pad])
 
     def theta0(self) -> np.ndarray:

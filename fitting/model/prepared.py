@@ -43,7 +43,8 @@ def prepare(cfg: FitConfig) -> Prepared:
     check_fits(rollout_estimate(cfg, capture), where="cloth.patches")
     scene = build_scene(cfg, capture)
     n_corr = 0 if scene.correction_basis is None else 3 * scene.correction_basis.shape[1]
-    free = FreeParameters.from_specs(cfg.parameter_specs(), n_correction=n_corr)
+    free = FreeParameters.from_specs(cfg.parameter_specs(), n_correction=n_corr,
+                                     n_calibration=4 if cfg.fit.capture_calibration else 0)
     problem = build_problem(cfg, scene, free, seed=cfg.fit.optimiser.seed)
     if problem.n_residuals == 0:
         raise ConfigError("fit.loss: no observation of any used term lies on the cloth in the fitted frames "

@@ -1,7 +1,9 @@
 """The least-squares problem of a fit: free constants θ → whitened residuals r(θ).
 
-θ holds the free ``ClothParams`` fields (their logs, by default) and, optionally, the
-coefficients (mm) of the smooth initial-position correction. ``residuals(θ, window)`` runs
+θ holds the free ``ClothParams`` fields (their logs, by default) and, optionally, the capture's
+calibration nuisances (scale error and offset, :meth:`Problem.to_sim_frame`) and the
+coefficients (mm) of the smooth initial-position correction (:mod:`fitting.model.parameters`).
+``residuals(θ, window)`` runs
 the rollout (:func:`clothjax.simulate`) over the first ``window`` fitted frames and returns,
 per term and observation, the error divided by that term's noise scale σ and scaled by
 √weight:
@@ -78,6 +80,8 @@ class Problem(eqx.Module):
     term_scale: Float[Array, " 3"]
     robust_scale: Float[Array, " 3"]
     correction_basis: Float[Array, "n B"] | None
+    calibration_centre: Float[Array, " 3"]
+    recalibrated: Float[Array, " n"]
     names: tuple[str, ...] = eqx.field(static=True)
     log: tuple[bool, ...] = eqx.field(static=True)
     n_frames: int = eqx.field(static=True)
@@ -85,6 +89,7 @@ class Problem(eqx.Module):
     solver: cj.SolverConfig = eqx.field(static=True)
     robust: str = eqx.field(static=True)
     use: tuple[bool, bool, bool] = eqx.field(static=True)
+    n_calibration: int = eqx.field(static=True, default=0)
 
     @property
     def n_residuals(self) -> int:
@@ -98,14 +103,42 @@ class Problem(eqx.Module):
             n += 3 * self.geometry.valid.size
         return n
 
+    def residual_frames(self) -> np.ndarray:
+        """(N,) the fitted-frame ordinal of every component of r(θ), in r's order: the blocks
+        within which capture errors are correlated (one frame's stereo and (u,v) map)."""
+        parts = []
+        for i, term in enumerate(TERMS):
+            if not self.use[i]:
+                continue
+            if term == "geometry":
+                K, P = self.geometry.valid.shape
+                parts.append(np.repeat(np.arange(K), P * 3))
+            else:
+                parts.append(np.repeat(np.asarray(getattr(self, term).ordinal), 3))
+        return np.concatenate(parts) if parts else np.zeros(0, int)
+
     def cloth_params(self, theta) -> cj.ClothParams:
         vals = {n: (jnp.exp(theta[i]) if lg else theta[i]) for i, (n, lg) in enumerate(zip(self.names, self.log))}
         return self.params.replace(**vals) if vals else self.params
 
+    def to_sim_frame(self, points, theta):
+        """Captured points (…, 3) m mapped into the simulation's frame by the capture-calibration
+        nuisances of θ: (p − c − t)/(1 + ε) + c, with ε = θ_s·10⁻³ the capture's scale error,
+        t = θ_t·10⁻³ m its offset, and c (3,) a fixed centre (the placed cloth's centroid), so
+        that a capture shrunk by ε is not read as stiffness. The identity without nuisances."""
+        if not self.n_calibration:
+            return points
+        k = len(self.names)
+        eps, t = theta[k] * 1e-3, theta[k + 1:k + 4] * 1e-3
+        return (points - self.calibration_centre - t) / (1.0 + eps) + self.calibration_centre
+
     def initial_state(self, theta) -> cj.State:
         x0 = self.x0
+        if self.n_calibration:                   # the placed state is a capture too (not the handles it follows)
+            w = self.recalibrated[:, None]
+            x0 = w * self.to_sim_frame(x0, theta) + (1.0 - w) * x0
         if self.correction_basis is not None:
-            c = theta[len(self.names):].reshape(-1, 3) * 1e-3
+            c = theta[len(self.names) + self.n_calibration:].reshape(-1, 3) * 1e-3
             x0 = x0 + self.correction_basis @ c
         return cj.initial_state(self.model, x=x0, v=self.v0, t=self.t0)
 
@@ -116,19 +149,21 @@ class Problem(eqx.Module):
                            dt=self.dt, n_frames=self.n_frames, substeps=self.substeps, solver=self.solver,
                            active_frames=active, throw=False)
 
-    def errors(self, xs: Float[Array, "F n 3"]) -> dict[str, Float[Array, "m 3"]]:
+    def errors(self, xs: Float[Array, "F n 3"], theta=None) -> dict[str, Float[Array, "m 3"]]:
         """Unweighted error vectors (m) of the used terms' observations for rollout frames ``xs``
-        (geometry: (K, P, 3), padded)."""
+        (geometry: (K, P, 3), padded), the captured points taken into the simulation's frame by
+        θ's calibration nuisances (:meth:`to_sim_frame`; none if ``theta`` is None)."""
         out = {}
+        cal = (lambda p: p) if theta is None else (lambda p: self.to_sim_frame(p, theta))
         for term, obs, used in (("features", self.features, self.use[0]), ("dense", self.dense, self.use[1])):
             if used:
                 sim = observe(xs.reshape(-1, 3), obs.frame[:, None] * xs.shape[1] + obs.vertices, obs.weights)
-                out[term] = sim - obs.target
+                out[term] = sim - cal(obs.target)
         if self.use[2]:
             frames = xs[self.frame_index]
             faces = self.model.mesh.faces
             out["geometry"] = jax.lax.map(lambda a: surface_offsets(a[0], a[1], faces),
-                                          (self.geometry.points, frames))
+                                          (cal(self.geometry.points), frames))
         return out
 
     def residuals(self, theta, window=None) -> Float[Array, " N"]:
@@ -139,7 +174,7 @@ class Problem(eqx.Module):
     def residuals_and_rollout(self, theta, window=None) -> tuple[Float[Array, " N"], cj.Rollout]:
         """r(θ) and the rollout it came from."""
         out = self.rollout(theta, window)
-        errs = self.errors(out.x)
+        errs = self.errors(out.x, theta)
         w = self.frame_index.shape[0] if window is None else window
         parts = []
         for i, term in enumerate(TERMS):
@@ -244,6 +279,9 @@ def build_problem(cfg: FitConfig, scene: Scene, free: FreeParameters, *, seed: i
     specs = cfg.parameter_specs()
     base = cj.ClothParams(**{k: (s.fixed if s.fixed is not None else s.init) for k, s in specs.items()})
     basis = scene.correction_basis
+    recalibrated = np.ones(len(scene.x0))
+    if scene.control is not None:
+        recalibrated[np.asarray(scene.control.vertices)] = 0.0
     if basis is not None and scene.control is not None:
         basis = basis.copy()
         basis[np.asarray(scene.control.vertices)] = 0.0
@@ -252,8 +290,10 @@ def build_problem(cfg: FitConfig, scene: Scene, free: FreeParameters, *, seed: i
                    frame_index=jnp.asarray(scene.frame_index, jnp.int32), features=feats, dense=dense,
                    geometry=geometry, term_scale=term_scale, robust_scale=robust_scale,
                    correction_basis=None if basis is None else jnp.asarray(basis),
+                   calibration_centre=jnp.asarray(np.asarray(scene.x0).mean(axis=0)),
+                   recalibrated=jnp.asarray(recalibrated),
                    names=free.names, log=free.log, n_frames=scene.n_frames, substeps=scene.substeps,
-                   solver=scene.solver, robust=loss.robust.kind, use=use)
+                   solver=scene.solver, robust=loss.robust.kind, use=use, n_calibration=free.n_calibration)
 
 
 def _empty_observations() -> Observations:

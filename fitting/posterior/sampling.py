@@ -40,6 +40,9 @@ def check_config(cfg) -> None:
         if cfg.parameter_specs()[k].bounds is None:
             raise ConfigError(f"fit.parameters.{k}.bounds: a posterior's prior needs finite positive bounds "
                               f"[lo, hi] for every free constant; {k} has none")
+    if cfg.fit.capture_calibration:
+        raise ConfigError("posterior: the capture-calibration nuisances (fit.capture_calibration) are not "
+                          "sampled; set it to false or remove the posterior section")
     if cfg.initial_state.correction is not None:
         raise ConfigError("posterior: the initial-position correction (initial_state.correction) is not "
                           "sampled; remove it or the posterior section")

@@ -16,11 +16,12 @@ from fitting.model.scene import Scene
 from fitting.optimise.results import FitRun
 
 
-def residual_table(problem: Problem, scene: Scene, xs: np.ndarray) -> dict:
-    """Per term: RMS error (mm) over all fitted frames and per fitted frame, and the count."""
+def residual_table(problem: Problem, scene: Scene, xs: np.ndarray, theta=None) -> dict:
+    """Per term: RMS error (mm) over all fitted frames and per fitted frame, and the count
+    (captured points in the simulation's frame by θ's calibration nuisances, if any)."""
     import jax.numpy as jnp
 
-    errs = {k: np.asarray(v) for k, v in problem.errors(jnp.asarray(xs)).items()}
+    errs = {k: np.asarray(v) for k, v in problem.errors(jnp.asarray(xs), None if theta is None else jnp.asarray(theta)).items()}
     numbers = [f.number for f in scene.fitted_frames]
     out = {}
     for term, e in errs.items():
@@ -60,6 +61,9 @@ def fit_json(cfg: FitConfig, scene: Scene, free: FreeParameters, runs: list[FitR
         "information_eigen": uncertainty["information_eigen"],
         "weakest_combination": uncertainty["weakest_combination"],
         "noise_scale_squared": uncertainty["noise_scale_squared"],
+        "reduced_chi2": uncertainty["reduced_chi2"],
+        "intervals": uncertainty["intervals"],
+        "intervals_note": uncertainty["intervals_note"],
         **({"noise_scale_squared_reason": uncertainty["noise_scale_note"]}
            if uncertainty.get("noise_scale_note") else {}),
         "noise_scale_used": uncertainty.get("noise_scale_used", uncertainty["noise_scale_squared"]),
@@ -71,8 +75,9 @@ def fit_json(cfg: FitConfig, scene: Scene, free: FreeParameters, runs: list[FitR
                                   "final_loss": r.final.loss if r.stages else None,
                                   "stages": [s.__dict__ for s in r.stages]} for r in runs],
                       "history": best.history},
-        "initial_correction_mm": (np.asarray(final.theta[len(free.names):]).reshape(-1, 3).tolist()
+        "initial_correction_mm": (np.asarray(final.theta[free.correction_slice]).reshape(-1, 3).tolist()
                                   if free.n_correction else None),
+        "capture_calibration": uncertainty.get("capture_calibration"),
     }
 
 

@@ -43,13 +43,13 @@ def make_capture(folder: Path, **changes) -> Path:
 
 
 def fabric(capture: Path, **fit) -> dict:
-    """A fabric.yaml mapping for the tiny swing (fit section overrides in ``fit``)."""
+    """A fabric.yaml mapping for the tiny swing (fit section overrides in ``fit``; the
+    discretisation check off unless ``fit`` turns it on)."""
     d = {"name": "tiny", "capture": {"path": str(capture / "capture_out")},
          "cloth": {"size": [SIZE, SIZE], "patches": [4, 4]},
          "scene": copy.deepcopy(SWING_TRUTH["scene"]),
          "simulation": {"dt": 0.005, "cg_tol": 1e-10}}
-    if fit:
-        d["fit"] = fit
+    d["fit"] = {"discretisation_check": False, **fit}   # one Jacobian at dt/2 more per fit: tested on its own
     return d
 
 

@@ -12,6 +12,7 @@ import pytest
 
 from fitting.config import load_config
 from fitting.optimise import Checkpoint, FitRun, StageResult, best_run, residuals_and_jacobian, run_fit
+from fitting.model.parameters import FreeParameters
 from fitting.optimise.stages import _run_stage
 from fitting.model.problem import FAILED_RESIDUAL, _robust
 from fitting.pipeline import fit, prepare
@@ -214,10 +215,8 @@ def test_a_constant_on_a_bound_is_marked():
 
 def test_uncertainty_of_a_non_finite_jacobian_is_nan_not_an_error():
     """A fit that ends as derivative_failed still gets its summary: NaN standard errors."""
-    from types import SimpleNamespace
-
-    free = SimpleNamespace(names=["k_stretch", "k_bend"], log=(True, True), values=np.exp,
-                           theta_bounds=lambda: (np.full(2, -10.0), np.full(2, 10.0)))
+    free = FreeParameters(names=("k_stretch", "k_bend"), log=(True, True), init=np.ones(2),
+                          lower=np.full(2, np.exp(-10.0)), upper=np.full(2, np.exp(10.0)))
     J = np.ones((6, 2))
     J[0, 1] = np.nan
     unc = gauss_newton(None, free, np.zeros(2), r=np.ones(6), J=J)
