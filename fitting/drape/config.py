@@ -53,6 +53,9 @@ class FitConfig(_Strict):
     sigma_geometry: float = Field(0.008, gt=0, description="m per coordinate: the drops' noise floor")
     sigma_silhouette: float = Field(1.5, gt=0, description="px per profile bin")
     profile_bins: int = Field(360, ge=16)
+    silhouette_residual: Literal["profile", "sorted"] = Field(
+        "profile", description="profile: ρ(φ − ψ) bin by bin, ψ fitted per drop; sorted: the profiles' sorted "
+                               "values (the distribution of radii: blind to where the folds are, and to ψ)")
     max_iterations: int = Field(12, ge=1)
 
     @field_validator("start", "prior_sd_log10")

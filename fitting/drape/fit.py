@@ -10,7 +10,9 @@ the closer of the two kept). Residuals, stacked over drops:
 
 * geometry: (x*_i − x_i^meas)/σ_g at every hanging vertex i (the drape's own (u,v) is the rest
   shape, so a vertex is its (u,v));
-* silhouette: (ρ_sim(φ_k − ψ) − ρ_meas(φ_k))/σ_s over the profile bins (:mod:`.silhouette`);
+* silhouette: (ρ_sim(φ_k − ψ) − ρ_meas(φ_k))/σ_s over the profile bins (:mod:`.silhouette`), or,
+  with ``silhouette_residual: sorted``, the two profiles' sorted values against each other (the
+  distribution of radii, blind to where the folds are and to ψ);
 * prior: (θ_j − θ_j⁰)/(ln 10 · sd_j) for every constant.
 
 Their Jacobian is ∂r/∂x · dx*/dθ with dx*/dθ by the implicit function theorem
@@ -118,13 +120,17 @@ def params_of(theta: dict, density: float) -> cj.ClothParams:
     return cj.ClothParams(density=density, **{k: density * math.exp(v) for k, v in theta.items()})
 
 
-def _silhouette_terms(drop: Drop, camera: Camera, sigma):
-    """Residual (bins,), ∂r/∂x (bins, n_vert·3) and ∂r/∂ψ (bins,) of a drop's silhouette."""
+def _silhouette_terms(drop: Drop, camera: Camera, sigma, sorted_=False):
+    """Residual (bins,), ∂r/∂x (bins, n_vert·3) and ∂r/∂ψ (bins,) of a drop's silhouette; with
+    ``sorted_``, of its sorted profile (the distribution of radii), where ψ has no part."""
     phi = jnp.asarray(bin_angles(len(drop.profile)))
 
     def r(x, psi):
         return (simulated_profile(x, drop.hem, camera, phi - psi) - drop.profile) / sigma
 
+    if sorted_:
+        target = jnp.sort(jnp.asarray(drop.profile))
+        r = lambda x, psi: (jnp.sort(simulated_profile(x, drop.hem, camera, phi)) - target) / sigma
     x = jnp.asarray(drop.x)
     val = r(x, drop.psi)
     jx = jax.jacrev(r, argnums=0)(x, drop.psi).reshape(len(phi), -1)
@@ -135,7 +141,9 @@ def _silhouette_terms(drop: Drop, camera: Camera, sigma):
 def _evaluate(drops, theta, cfg: DrapeConfig, camera, mode, names, log=None):
     """Solve every drop at θ; residuals, Jacobian wrt [θ_free…, ψ_d…] and wrt every constant."""
     params = params_of(theta, cfg.density)
-    rows, jac_free, jac_all, n_psi = [], [], [], sum(d.profile is not None for d in drops) if mode == "silhouette" else 0
+    sorted_ = cfg.fit.silhouette_residual == "sorted"
+    rows, jac_all = [], []
+    n_psi = sum(d.profile is not None for d in drops) if mode == "silhouette" and not sorted_ else 0
     ipsi = 0
     for d in drops:
         t0 = time.time()
@@ -164,11 +172,12 @@ def _evaluate(drops, theta, cfg: DrapeConfig, camera, mode, names, log=None):
             J = (dx[d.free] / cfg.fit.sigma_geometry).reshape(-1, len(CONSTANTS))
             jpsi = np.zeros((len(r), n_psi))
         else:
-            r, jx, jp = _silhouette_terms(d, camera, cfg.fit.sigma_silhouette)
+            r, jx, jp = _silhouette_terms(d, camera, cfg.fit.sigma_silhouette, sorted_)
             J = jx @ dx.reshape(-1, len(CONSTANTS))
             jpsi = np.zeros((len(r), n_psi))
-            jpsi[:, ipsi] = jp
-            ipsi += 1
+            if n_psi:
+                jpsi[:, ipsi] = jp
+                ipsi += 1
         rows.append(r)
         jac_all.append(np.concatenate([J, jpsi], axis=1))
     r = np.concatenate(rows)
@@ -214,7 +223,7 @@ def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=prin
     if not drops:
         raise InputError(f"drape fit '{mode}': no drop has the data it needs")
     free_idx = [CONSTANTS.index(k) for k in names]
-    n_psi = len(drops) if mode == "silhouette" else 0
+    n_psi = len(drops) if mode == "silhouette" and cfg.fit.silhouette_residual == "profile" else 0
 
     def full(r, J, theta):
         pr = np.array([(theta[k] - start[k]) / prior_sd[k] for k in CONSTANTS])
@@ -241,7 +250,7 @@ def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=prin
                 step = np.array([new[k] - theta[k] for k in CONSTANTS])
                 d.x = d.x + d.dx @ step
                 d.x[~d.free] = saved[i][0][~d.free]
-                if mode == "silhouette":
+                if n_psi:
                     d.psi = saved[i][1] + float(delta[len(names) + i])
             r_new, J_new = full(*_evaluate(drops, new, cfg, camera, mode, names, log), new)
             c_new = 0.5 * r_new @ r_new
