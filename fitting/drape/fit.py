@@ -18,8 +18,9 @@ the closer of the two kept). Residuals, stacked over drops:
 Their Jacobian is ∂r/∂x · dx*/dθ with dx*/dθ by the implicit function theorem
 (:func:`clothjax.static.equilibrium_jacobian`): no rollout. Levenberg–Marquardt steps; the
 Laplace covariance s²(JᵀJ)⁻¹ (s² = χ²/(n − p), the residuals' own scale) gives each constant's
-interval, for the held constants too (the information the drapes hold on them, beside their
-prior): a constant is *determined* when its interval is narrower than a tenth of its prior's.
+interval, for the held constants too (the information the drapes hold on them, with their
+prior): a constant is *determined* when its 95 % interval spans less than a factor of 2 (as
+elsewhere in ``fitting``).
 """
 
 from __future__ import annotations
@@ -281,7 +282,7 @@ def fit(drops: list[Drop], cfg: DrapeConfig, camera: Camera, mode: str, log=prin
             fitted=k in names, per_density=ratio, at_density=ratio * cfg.density,
             interval95_per_density=[ratio * math.exp(-1.96 * sd), ratio * math.exp(1.96 * sd)],
             sd_log10=sd / math.log(10), prior_sd_log10=cfg.fit.prior_sd_log10[k],
-            determined=bool(sd / math.log(10) < 0.1 * cfg.fit.prior_sd_log10[k]))
+            determined=bool(math.exp(2 * 1.96 * sd) < 2.0))
     per_drop = [drop_figures(d, camera, mode) for d in drops]
     # Each specimen alone, linearised: one Gauss–Newton step from the joint θ on that specimen's
     # residuals (and the prior), the free constants only.

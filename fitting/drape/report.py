@@ -80,7 +80,7 @@ def write_report(out: Path, doc: dict) -> None:
          "", "k_bend is per interior edge of this mesh (N·m; E = k/2·θ²), stretch and shear per unit area (N/m).",
          "Intervals: Laplace, s²(JᵀJ)⁻¹ with s² the residuals' own scale; the residuals of one drape are",
          "correlated (a fold moves as a whole), so they are optimistic: the spread across specimens is the",
-         "honest figure. *determined*: sd(log10) below a tenth of the prior's.", ""]
+         "honest figure. *determined*: the 95 % interval spans less than a factor of 2.", ""]
     for fit in doc["fits"]:
         L += [f"## {fit['mode']} fit (all drops jointly)", "",
               f"Residual scale {fit['residual_scale']:.3g} {fit['residual_scale_units']}; {len(fit['cost_history']) - 1} "
