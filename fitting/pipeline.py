@@ -119,7 +119,8 @@ def _half_step(cfg: FitConfig, free, theta, unc: dict) -> dict:
                                   "substeps": sim.substeps if sim.substeps == "auto" else 2 * sim.substeps})
     problem_half = prepare(cfg.model_copy(update={"simulation": half})).problem
     se_theta = np.sqrt(np.clip(np.diag(np.asarray(unc["cov_theta"])), 0, None))
-    out = half_step_check(problem_half, free, np.asarray(theta), se_theta)
+    held = np.array([unc["constants"][n]["verdict"] == "not determined" for n in free.names], bool)
+    out = half_step_check(problem_half, free, np.asarray(theta), se_theta, held=held)
     out["dt"] = sim.dt / 2
     return out
 
