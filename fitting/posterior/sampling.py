@@ -117,6 +117,25 @@ def _start_ball(density, problem, z_mean, z_cov, walkers: int, scale: float, rng
                        "fails or the prior excludes the fit's neighbourhood); check the bounds and init_scale")
 
 
+DEFAULT_SAMPLER_WHY = (
+    "emcee stays the default sampler: in the race on the 6 × 6 swing (benchmarks/RESULTS.md, posterior; "
+    "300 s each) emcee's differential-evolution moves (moves: de) gave 0.28 effective samples per second, "
+    "its stretch move 0.12 and NUTS 0.05 with its warm-up (0.27 after it), and 5 % of NUTS's transitions "
+    "diverged; NUTS (sampler: nuts) mixed best (R̂ 1.04 against 1.13 and 1.37), so prefer it, or moves: de, "
+    "for long runs to the stopping rule")
+"""Why :class:`~fitting.config.PosteriorConfig`'s default ``sampler`` is what it is (the race of
+``benchmarks/posterior.py``); the report quotes it."""
+
+
+def sampler_why(sampler: str) -> str:
+    """The report's sentence on why ``sampler`` ran: the default and its measurement, or the
+    configuration's choice."""
+    default = PosteriorConfig.model_fields["sampler"].default
+    if sampler == default:
+        return f"{DEFAULT_SAMPLER_WHY}."
+    return f"{sampler} was configured (posterior.sampler). {DEFAULT_SAMPLER_WHY}."
+
+
 def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConfig, *, path: Path,
                      fingerprint: str = "", resume: bool = False, progress: bool = True, s2: float = 1.0,
                      n_residuals: int | None = None, on_step=None) -> dict:
@@ -136,7 +155,8 @@ def sample_posterior(density, problem, theta_hat, cov_theta, post: PosteriorConf
     if density.dim * 2 > post.walkers and post.sampler != "nuts":
         raise ConfigError(f"posterior.walkers: emcee needs at least twice the {density.dim} sampled coordinates, "
                           f"got {post.walkers}")
-    out = {"emcee": [], "nuts": None, "z_mean": z_mean, "z_cov": z_cov, "compile_seconds": None}
+    out = {"emcee": [], "nuts": None, "z_mean": z_mean, "z_cov": z_cov, "compile_seconds": None,
+           "sampler": {"used": post.sampler, "why": sampler_why(post.sampler)}}
     z_mean, z_cov = _inside(density, z_mean, z_cov)
     if post.sampler in ("emcee", "both"):
         for k in range(post.runs):
@@ -199,6 +219,8 @@ def analyse(results: dict, density, free, theta_hat, cov_theta) -> dict:
     p = len(free.names)
     sd_theta = np.sqrt(np.clip(np.diag(cov_theta)[:p], 0, None))
     doc = {"coordinates": names, "constants": list(free.names)}
+    if results.get("sampler"):
+        doc["sampler"] = results["sampler"]
 
     def values(z):
         v = np.exp(z[:, :p]) if density.log_coords else z[:, :p]
