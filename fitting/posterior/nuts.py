@@ -58,6 +58,8 @@ DA_T0, DA_GAMMA, DA_KAPPA = 10.0, 0.05, 0.75
 METRIC_SHRINK = 5.0
 """Pseudo-draws of the Laplace covariance in the window-adapted metric (Stan shrinks towards
 10⁻³·I with the same weight; the Laplace covariance is the better prior guess here)."""
+U_PRIOR_SD = math.pi / math.sqrt(3.0)
+"""The sd of logit coordinates under a uniform prior on the box (a standard logistic)."""
 _RECORDS = ("position", "logdensity", "acceptance", "steps", "depth", "divergent", "step_size")
 
 
@@ -381,6 +383,11 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
         zc = np.clip(np.asarray(z_mean, float), box[0] + 1e-6 * (box[1] - box[0]), box[1] - 1e-6 * (box[1] - box[0]))
         g = (box[1] - box[0]) / ((zc - box[0]) * (box[1] - zc))
         laplace = laplace_z * np.outer(g, g)
+        # no wider than the prior itself in u (a logistic, sd π/√3): near a bound the linearised
+        # map overstates the spread of a constant the data leave against it
+        sd = np.sqrt(np.diag(laplace))
+        f = np.minimum(1.0, U_PRIOR_SD / sd)
+        laplace = laplace * np.outer(f, f)
         sampled = LogitDensity(density, jnp.asarray(box[0]), jnp.asarray(box[1]))
         to_u, to_z = (lambda z: to_unbounded(z, box)), (lambda u: from_unbounded(u, box))
     else:
@@ -455,6 +462,9 @@ def run_nuts(density: LogDensity, problem: Problem | None, z_mean: np.ndarray, z
             compiled = f.lower(*call, *args_static).compile()
             if compile_s is None or not math.isfinite(compile_s):
                 compile_s = time.perf_counter() - t0
+            if progress:
+                tqdm.write(f"nuts: one block ({block} transitions × {C} chains on {devices} device(s)) compiled in "
+                           f"{time.perf_counter() - t0:.0f} s")
         t0 = time.perf_counter()
         keys, pos, das, lp0, out = compiled(*call, *args_static)
         keys, pos, das, lp0 = (np.asarray(x) for x in (keys, pos, das, lp0))

@@ -216,6 +216,7 @@ def test_cli_samples_the_tiny_swing_and_writes_every_output(tmp_path):
         assert set(h) == {"emcee_run0", "emcee_run1"} and h["emcee_run0"]["chain"].shape == (40, 16, 7)
     md = (out / "posterior.md").read_text()
     assert "effective samples/s" in md and "![corner.png](corner.png)" in md
+    assert doc["sampler"]["used"] == "emcee" and "**Sampler: emcee.** emcee stays the default" in md
 
 
 def test_a_chain_that_never_moved_has_no_effective_samples():
