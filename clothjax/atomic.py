@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clothjax.errors import FileFormatError, MissingInput
+from clothjax.errors import FileFormatError, require_file
 
 __all__ = ["atomic_output", "write_bytes", "write_text", "write_json", "strict_json", "savez", "write_png",
            "write_figure", "read_json", "restore_nonfinite"]
@@ -187,9 +187,7 @@ def read_json(path, *, what: str | None = None, required=(), restore: bool = Fal
     (clothjax.errors) naming the file, and the line and column of a syntax error."""
     path = Path(path)
     what = what or path.name
-    if not path.is_file():
-        raise MissingInput(f"{path}: {what} not found" if not path.exists() else
-                           f"{path}: is a folder, expected the file {what}")
+    require_file(path, what)
 
     def refuse(name):
         raise ValueError(f"{name} is not JSON (RFC 8259 has no non-finite numbers)")

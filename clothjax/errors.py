@@ -21,6 +21,16 @@ class MissingInput(InputError, FileNotFoundError):
     """An input file or folder that does not exist (also a ``FileNotFoundError``)."""
 
 
+def require_file(path, what: str) -> None:
+    """Raise :class:`MissingInput` unless ``path`` is a file (``what``: its kind, for the message)."""
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise MissingInput(f"{path}: {what} not found" if not path.exists() else
+                           f"{path}: is a folder, expected the file {what}")
+
+
 class FileFormatError(InputError):
     """A file that cannot be read as what it should be (truncated, foreign, wrong keys or shapes)."""
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from clothjax.errors import FileFormatError, MissingInput
+from clothjax.errors import FileFormatError, require_file
 
 __all__ = ["open_h5"]
 
@@ -23,9 +23,7 @@ def open_h5(path, *, what: str | None = None, mode: str = "r"):
 
     path = Path(path)
     what = what or path.name
-    if not path.is_file():
-        raise MissingInput(f"{path}: {what} not found" if not path.exists() else
-                           f"{path}: is a folder, expected the file {what}")
+    require_file(path, what)
     try:
         return h5py.File(path, mode)
     except OSError as exc:

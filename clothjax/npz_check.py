@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clothjax.errors import FileFormatError, MissingInput
+from clothjax.errors import FileFormatError, require_file
 
 __all__ = ["Spec", "load_npz", "check_arrays"]
 
@@ -43,9 +43,7 @@ def load_npz(path, *, what: str | None = None) -> dict[str, np.ndarray]:
     when it is truncated, not an npz archive, holds pickled objects or cannot be decompressed."""
     path = Path(path)
     what = what or path.name
-    if not path.is_file():
-        raise MissingInput(f"{path}: {what} not found" if not path.exists() else
-                           f"{path}: is a folder, expected the file {what}")
+    require_file(path, what)
     try:
         z = np.load(path, allow_pickle=False)
         if not isinstance(z, np.lib.npyio.NpzFile):
