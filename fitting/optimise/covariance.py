@@ -192,7 +192,7 @@ def gauss_newton(problem: Problem, free: FreeParameters, theta, *, r=None, J=Non
                            "se_gauss_newton": float(free.natural_se(th, se_gn)[i]),
                            "se_sandwich": float(free.natural_se(th, se_sw)[i]) if se_sw is not None else None}
     calibration = None
-    if getattr(free, "n_calibration", 0):
+    if free.n_calibration:
         sl = free.calibration_slice
         full = sandwich if sandwich is not None else cov
         se_cal = np.sqrt(np.clip(np.diag(full)[sl], 0, None))
